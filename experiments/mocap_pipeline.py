@@ -536,6 +536,12 @@ def run(args: argparse.Namespace, out: Path, say: Callable[[str], None]) -> dict
     return summary
 
 
+def _add_file_options(ap: argparse.ArgumentParser, *options: tuple[str, Path, str]) -> None:
+    """Add ``(flag, default path, help)`` options, in order; the defaults become strings."""
+    for flag, default, help_text in options:
+        ap.add_argument(flag, default=str(default), help=help_text)
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
@@ -555,26 +561,25 @@ def _parser() -> argparse.ArgumentParser:
         help="ExternalLoads .xml (default: the one exported from a .c3d trial, or the data set's "
         "with the default trial)",
     )
-    ap.add_argument(
-        "--static",
-        default=str(WALK / "ExpData" / "static_walk_1.trc"),
-        help="static trial, .trc or .c3d",
-    )
-    ap.add_argument("--model", default=str(GENERIC), help="generic OpenSim model (.osim)")
-    ap.add_argument(
-        "--marker-set",
-        default=str(WALK / "Scale" / "markerset_walk_preScale.xml"),
-        help="marker set (.xml) applied to the generic model",
-    )
-    ap.add_argument(
-        "--scale-setup",
-        default=str(WALK / "Scale" / "scale_setup_walk.xml"),
-        help="ScaleTool setup whose marker-placement tasks are used",
-    )
-    ap.add_argument(
-        "--ik-setup",
-        default=str(WALK / "IK" / "ik_setup_walk.xml"),
-        help="InverseKinematicsTool setup (task weights, time range)",
+    _add_file_options(
+        ap,
+        ("--static", WALK / "ExpData" / "static_walk_1.trc", "static trial, .trc or .c3d"),
+        ("--model", GENERIC, "generic OpenSim model (.osim)"),
+        (
+            "--marker-set",
+            WALK / "Scale" / "markerset_walk_preScale.xml",
+            "marker set (.xml) applied to the generic model",
+        ),
+        (
+            "--scale-setup",
+            WALK / "Scale" / "scale_setup_walk.xml",
+            "ScaleTool setup whose marker-placement tasks are used",
+        ),
+        (
+            "--ik-setup",
+            WALK / "IK" / "ik_setup_walk.xml",
+            "InverseKinematicsTool setup (task weights, time range)",
+        ),
     )
     ap.add_argument(
         "--mass",

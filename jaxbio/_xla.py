@@ -4,7 +4,11 @@ import functools
 
 import jax
 
-_CANDIDATES = (
+# Fast-compile option sets, tried in order (an XLA build may lack an option): XLA's CPU back end
+# at LLVM optimisation level 0 with the classic (non-MLIR) fusion emitters compiles large
+# programs several times faster than the defaults (about three times for the whole-trial
+# inverse dynamics program), with the same numbers to rounding.
+FAST_COMPILE_CANDIDATES = (
     {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False},
     {"xla_backend_optimization_level": 0},
 )
@@ -18,10 +22,26 @@ def fast_compile_options() -> dict:
     effort only, not IEEE results. Each candidate is probed with a tiny program and the first
     one the installed XLA build accepts is returned ({} when it knows none of them).
     """
-    for opts in _CANDIDATES:
+    for opts in FAST_COMPILE_CANDIDATES:
         try:
             jax.jit(lambda x: x + 1, compiler_options=opts).lower(1.0).compile()
             return dict(opts)
         except Exception:  # an XLA build without the option
             continue
     return {}
+
+
+def compile_first_accepted(lowered, option_sets=FAST_COMPILE_CANDIDATES):
+    """Compile ``lowered`` (a ``jax.stages.Lowered``) with the first option set XLA accepts.
+
+    Unlike :func:`fast_compile_options` this needs no probe program: each set is tried on the
+    program itself, a set with an option this XLA build does not know is skipped, any other
+    compilation error is raised, and XLA's default options come last.
+    """
+    for opts in option_sets:
+        try:
+            return lowered.compile(opts)
+        except Exception as err:  # noqa: BLE001 - XLA raises its own runtime error type
+            if "compile option" not in str(err):
+                raise
+    return lowered.compile()

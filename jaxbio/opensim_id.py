@@ -84,6 +84,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._xla import FAST_COMPILE_CANDIDATES, compile_first_accepted
 from .dynamics import inverse_dynamics
 from .io.opensim import (
     OsimJointTransform,
@@ -133,15 +134,11 @@ OsimModel = tuple[Skeleton, OsimModelInfo]
 
 REACTION_FRAMES = ("ground", "parent", "child")
 
-# Compiler options for fast compilation, tried in order (an XLA build may lack an option):
-# XLA's CPU back end at LLVM optimisation level 0 with the classic (non-MLIR) fusion emitters
-# compiles the whole-trial program about three times faster than the defaults; the numbers
-# agree with a default compilation to ~1e-16 relative and one call over 600 frames still
-# takes well under a tenth of a second.
-_FAST_COMPILE = (
-    {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False},
-    {"xla_backend_optimization_level": 0},
-)
+# Compiler options for fast compilation, tried in order (jaxbio._xla): the whole-trial program
+# compiles about three times faster than with the defaults; the numbers agree with a default
+# compilation to ~1e-16 relative and one call over 600 frames still takes well under a tenth
+# of a second.
+_FAST_COMPILE = FAST_COMPILE_CANDIDATES
 
 # Actuators whose force is control x optimal force: zero without a controller.
 _ZERO_CONTROL_ACTUATORS = {
@@ -868,15 +865,8 @@ _COMPILED: dict = {}
 _CACHE_SIZE = 16
 
 
-def _compile(lowered, option_sets):
-    """Compile with the first option set this XLA accepts (default options last)."""
-    for opts in option_sets:
-        try:
-            return lowered.compile(opts)
-        except Exception as err:  # noqa: BLE001 - XLA raises its own runtime error type
-            if "compile option" not in str(err):
-                raise
-    return lowered.compile()
+# compile with the first option set this XLA accepts (default options last)
+_compile = compile_first_accepted
 
 
 def _one_frame(static, joint_frames, params, q, qd, qdd, loads):

@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 from jax.test_util import check_jvp, check_vjp
+from mujoco_reference import TREE_XML, mujoco_dynamics, pure_rigid_body, random_state, rel_err, unit
 
 import jaxbio
 from jaxbio import Ball, ExternalLoads, Free, Hinge, Skeleton, Slide
@@ -43,20 +44,9 @@ def check_grads(g, args):
     check_vjp(f, lambda *a: (f(*a), lambda ct: vjp(a, ct)), args)
 
 
-def _err(got, ref):
-    """Max abs error relative to the max abs reference value."""
-    got, ref = np.asarray(got), np.asarray(ref)
-    return float(np.abs(got - ref).max() / max(np.abs(ref).max(), 1e-300))
-
-
-def _unit(v):
-    v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v)
-
-
 def _quat_to_matrix(q):
     out = np.zeros(9)
-    mujoco.mju_quat2Mat(out, _unit(q))
+    mujoco.mju_quat2Mat(out, unit(q))
     return out.reshape(3, 3)
 
 
@@ -75,7 +65,7 @@ M_P, L_P, I_P = 1.7, 0.45, 0.031
 # double pendulum: masses, link length, CoM distances, inertias about the CoM (y axis)
 M1, M2, L1, LC1, LC2, I1, I2 = 2.1, 1.3, 0.6, 0.27, 0.31, 0.07, 0.04
 # slide: mass and (tilted) axis
-M_S, AXIS_S = 3.2, _unit([0.6, 0.0, 0.8])
+M_S, AXIS_S = 3.2, unit([0.6, 0.0, 0.8])
 # free flyer: mass, CoM offset, inertia about the CoM (body frame)
 M_F = 4.0
 C_F = np.array([0.05, -0.03, 0.12])
@@ -115,7 +105,7 @@ def analytic_skeleton() -> Skeleton:
 
 
 def _random_analytic_state(rng):
-    q = np.concatenate([rng.uniform(-2, 2, 4), rng.normal(0, 0.5, 3), _unit(rng.normal(size=4))])
+    q = np.concatenate([rng.uniform(-2, 2, 4), rng.normal(0, 0.5, 3), unit(rng.normal(size=4))])
     return q, rng.normal(0, 2.0, 10), rng.normal(0, 5.0, 10)
 
 
@@ -204,88 +194,8 @@ def test_pendulum_reaction_is_newton_at_the_com(analytic):
 
 # ================================================================ MuJoCo reference
 
-DYN_XML = """
-<mujoco model="dynamics_tree">
-  <compiler angle="radian"/>
-  <option gravity="0.2 -0.1 -9.81"/>
-  <worldbody>
-    <body name="base" pos="0.1 0.2 0.9" quat="0.96 0.1 0.2 -0.1">
-      <inertial pos="0.02 0 0.05" mass="8" fullinertia="0.2 0.18 0.1 0.01 -0.02 0.005"/>
-      <site name="base_site" pos="0 0.1 0"/>
-      <body name="trunk" pos="0 0 0.2" euler="0.1 -0.2 0.3">
-        <joint name="lumbar" type="ball" pos="0.01 -0.02 -0.05"/>
-        <inertial pos="0 0.01 0.2" mass="20" quat="0.9 0.1 0.3 0.2" diaginertia="0.9 0.8 0.3"/>
-        <body name="frame" pos="0 0.18 0.4" axisangle="0 0 1 0.4">
-          <body name="arm" pos="0 0.02 0">
-            <joint name="sh_flex" type="hinge" axis="0 1 0" pos="0 0 0.02" ref="0.2"/>
-            <joint name="sh_tx" type="slide" axis="0.3 0 1" ref="0.03"/>
-            <joint name="sh_abd" type="hinge" axis="1 0 0.2" pos="0.01 0 0"/>
-            <inertial pos="0 0 -0.15" mass="2" diaginertia="0.02 0.021 0.003"/>
-            <body name="hand" pos="0 0 -0.3" quat="0.8 0 0.6 0">
-              <joint name="wrist" type="ball" pos="0 0.01 0.02"/>
-              <inertial pos="0.01 0 -0.05" mass="0.5" diaginertia="0.001 0.0012 0.0005"/>
-            </body>
-          </body>
-        </body>
-      </body>
-      <body name="leg" pos="0 -0.1 -0.1" euler="0.2 0 0">
-        <joint name="leg_slide" type="slide" axis="0 0 1" ref="-0.02"/>
-        <joint name="knee" type="hinge" axis="0 1 0" pos="0 0 -0.2" ref="-0.3"/>
-        <inertial pos="0 0 -0.3" mass="4" diaginertia="0.1 0.095 0.012"/>
-      </body>
-    </body>
-  </worldbody>
-</mujoco>
-"""
-
 NSTATE = 4
 H_FD = 1e-5  # [s]: truncation O(h^2) ~1e-9 relative, rounding ~1e-10
-
-
-def random_state(m, rng):
-    """A random (q, qd, qdd) in MuJoCo's layout: unit quaternions, joints away from qpos0."""
-    q = m.qpos0.copy()
-    for j in range(m.njnt):
-        a, t = m.jnt_qposadr[j], m.jnt_type[j]
-        if t == mujoco.mjtJoint.mjJNT_FREE:
-            q[a : a + 3] = rng.normal(0, 0.5, 3)
-            q[a + 3 : a + 7] = _unit(rng.normal(size=4))
-        elif t == mujoco.mjtJoint.mjJNT_BALL:
-            q[a : a + 4] = _unit(rng.normal(size=4))
-        else:
-            q[a] += rng.uniform(-1.2, 1.2)
-    return q, rng.normal(0, 2.0, m.nv), rng.normal(0, 8.0, m.nv)
-
-
-def pure_rigid_body(m):
-    """Make mj_inverse pure rigid-body inverse dynamics (no constraints or passive forces)."""
-    m.opt.disableflags |= (
-        mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
-        | mujoco.mjtDisableBit.mjDSBL_SPRING
-        | mujoco.mjtDisableBit.mjDSBL_DAMPER
-    )
-    m.dof_armature[:] = 0.0
-    m.body_gravcomp[:] = 0.0
-    return m
-
-
-def mujoco_dynamics(m, q, qd, qdd, want_mass_matrix=True):
-    """tau, joint reactions (moment about the body origin, world frame) and M from MuJoCo C."""
-    d = mujoco.MjData(m)
-    d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, qdd
-    mujoco.mj_inverse(m, d)
-    mujoco.mj_rnePostConstraint(m, d)
-    # cfrc_int: force from the parent, as a spatial force about subtree_com of the root body
-    force = d.cfrc_int[1:, 3:].copy()
-    c = d.subtree_com[m.body_rootid[1:]]
-    moment = d.cfrc_int[1:, :3] + np.cross(c - d.xpos[1:], force)
-    out = dict(tau=d.qfrc_inverse.copy(), joint_force=force, joint_moment=moment)
-    if want_mass_matrix:
-        out["root_com"], out["moment_about_root_com"] = c, d.cfrc_int[1:, :3].copy()
-        M = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, d, M)
-        out["M"] = M
-    return out
 
 
 def _kinetic_energy(skel, q, qd):
@@ -312,8 +222,8 @@ def _all_dynamics(skel, q, qd, qdd):
 
 @pytest.fixture(scope="module")
 def tree():
-    """DYN_XML, NSTATE random states plus q(-h), q(+h) along state 0, jaxbio and MuJoCo outputs."""
-    m = pure_rigid_body(mujoco.MjModel.from_xml_string(DYN_XML))
+    """TREE_XML, NSTATE random states plus q(-h), q(+h) along state 0, jaxbio and MuJoCo outputs."""
+    m = pure_rigid_body(mujoco.MjModel.from_xml_string(TREE_XML))
     skel = jaxbio.load_mjcf(m)
     rng = np.random.default_rng(11)
     states = [random_state(m, rng) for _ in range(NSTATE)]
@@ -335,7 +245,7 @@ def test_tree_matches_mujoco(tree, field):
     got = out["M"] if field == "M" else getattr(out["res"], field)
     got = got[:NSTATE]
     assert got.shape == ref[field].shape
-    assert _err(got, ref[field]) < 1e-12, (field, _err(got, ref[field]))
+    assert rel_err(got, ref[field]) < 1e-12, (field, rel_err(got, ref[field]))
 
 
 def test_moment_about_other_points(tree):
@@ -343,7 +253,7 @@ def test_moment_about_other_points(tree):
     _, _, _, out, ref = tree
     res = jax.tree_util.tree_map(lambda x: x[:NSTATE], out["res"])
     got = jax.vmap(lambda r, c: r.moment_about(c))(res, ref["root_com"])
-    assert _err(got, ref["moment_about_root_com"]) < 1e-12
+    assert rel_err(got, ref["moment_about_root_com"]) < 1e-12
 
 
 def test_massless_welded_body_transmits_the_wrench(tree):
@@ -361,14 +271,14 @@ def test_massless_welded_body_transmits_the_wrench(tree):
 
 def test_zero_acceleration_gives_bias_forces(tree):
     out = tree[3]
-    assert _err(out["tau_no_qdd"], out["bias"]) < 1e-14
+    assert rel_err(out["tau_no_qdd"], out["bias"]) < 1e-14
 
 
 def test_mass_matrix_times_qdd_plus_bias_is_tau(tree):
     _, _, states, out, _ = tree
     qdd = np.stack([s[2] for s in states])
     lhs = np.einsum("kij,kj->ki", out["M"], qdd) + out["bias"]
-    assert _err(lhs, out["res"].tau) < 1e-13
+    assert rel_err(lhs, out["res"].tau) < 1e-13
 
 
 def test_mass_matrix_is_symmetric_positive_definite(tree):
@@ -388,7 +298,7 @@ def test_root_carries_the_weight_at_rest(tree):
 
 def test_forward_dynamics_inverts_inverse_dynamics(analytic):
     _, states, _, qdd_back = analytic
-    assert _err(np.stack(qdd_back), np.stack([s[2] for s in states])) < 1e-12
+    assert rel_err(np.stack(qdd_back), np.stack([s[2] for s in states])) < 1e-12
 
 
 def test_kinetic_energy_from_mass_matrix_equals_segment_sum(tree):
@@ -422,7 +332,7 @@ def _compare_with_mujoco(m, skel, nstate, rng):
         ref = mujoco_dynamics(m, q, qd, qdd, want_mass_matrix=False)
         res = _INVERSE_DYNAMICS(skel, jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd))
         for k in ("tau", "joint_force", "joint_moment"):
-            worst[k] = max(worst.get(k, 0.0), _err(getattr(res, k), ref[k]))
+            worst[k] = max(worst.get(k, 0.0), rel_err(getattr(res, k), ref[k]))
     return worst
 
 
@@ -555,7 +465,7 @@ def test_loads_enter_as_minus_jacobian_transpose(loaded):
             f, p, n = (np.asarray(x[k]) for x in (loads.force, loads.point, loads.moment))
             mujoco.mj_applyFT(m, d, f, n, p, b + 1, qfrc)
         got = np.asarray(out["res"].tau - out["free"])
-        assert _err(got, -qfrc) < 1e-12
+        assert rel_err(got, -qfrc) < 1e-12
 
 
 def test_quasi_static_and_forward_dynamics_with_loads(loaded):
@@ -565,7 +475,7 @@ def test_quasi_static_and_forward_dynamics_with_loads(loaded):
             np.testing.assert_array_equal(
                 getattr(out["static"], field), getattr(out["rest"], field)
             )
-        assert _err(out["qdd_back"], qdd) < 1e-12
+        assert rel_err(out["qdd_back"], qdd) < 1e-12
 
 
 def test_loads_on_by_names(loaded):
@@ -636,16 +546,14 @@ def _grad_skeleton():
         parent=(-1, 0),
         joints=(
             Ball("ball", anchor=np.array([0.01, -0.02, 0.05])),
-            Hinge(
-                "hinge", axis=_unit([0.2, 1.0, 0.1]), anchor=np.array([0.02, 0.0, 0.01]), ref=0.1
-            ),
+            Hinge("hinge", axis=unit([0.2, 1.0, 0.1]), anchor=np.array([0.02, 0.0, 0.01]), ref=0.1),
         ),
         joint_body=(0, 1),
         mass=np.array([2.5, 1.2]),
         com=rng.normal(0, 0.1, (2, 3)),
         inertia=np.stack([_spd(rng, 0.05) for _ in range(2)]),
         body_pos=np.array([[0.1, 0.0, 1.0], [0.0, 0.03, -0.4]]),
-        body_quat=np.stack([_unit(rng.normal(size=4)) for _ in range(2)]),
+        body_quat=np.stack([unit(rng.normal(size=4)) for _ in range(2)]),
     )
 
 
@@ -653,7 +561,7 @@ def _grad_skeleton():
 def grad_case():
     skel = _grad_skeleton().validate()
     rng = np.random.default_rng(9)
-    q = jnp.asarray(np.concatenate([_unit(rng.normal(size=4)), [0.4]]))
+    q = jnp.asarray(np.concatenate([unit(rng.normal(size=4)), [0.4]]))
     qd, qdd = jnp.asarray(rng.normal(size=4)), jnp.asarray(rng.normal(size=4))
     return skel, q, qd, qdd
 

@@ -7,6 +7,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco_reference import (
+    TREE_FLYER_XML,
+    mujoco_dynamics,
+    pure_rigid_body,
+    random_states,
+    rel_err,
+)
 
 import jaxbio
 from jaxbio import ExternalLoads, Hinge, Skeleton, _unrolled
@@ -15,98 +22,6 @@ from jaxbio.joints import CustomJoint
 
 FAST_COMPILE = fast_compile_options()
 FIELDS = ("tau", "joint_force", "joint_moment", "body_position")
-
-TREE_XML = """
-<mujoco model="unrolled_tree">
-  <compiler angle="radian"/>
-  <option gravity="0.2 -0.1 -9.81"/>
-  <worldbody>
-    <body name="base" pos="0.1 0.2 0.9" quat="0.96 0.1 0.2 -0.1">
-      <inertial pos="0.02 0 0.05" mass="8" fullinertia="0.2 0.18 0.1 0.01 -0.02 0.005"/>
-      <body name="trunk" pos="0 0 0.2" euler="0.1 -0.2 0.3">
-        <joint name="lumbar" type="ball" pos="0.01 -0.02 -0.05"/>
-        <inertial pos="0 0.01 0.2" mass="20" quat="0.9 0.1 0.3 0.2" diaginertia="0.9 0.8 0.3"/>
-        <body name="frame" pos="0 0.18 0.4" axisangle="0 0 1 0.4">
-          <body name="arm" pos="0 0.02 0">
-            <joint name="sh_flex" type="hinge" axis="0 1 0" pos="0 0 0.02" ref="0.2"/>
-            <joint name="sh_tx" type="slide" axis="0.3 0 1" ref="0.03"/>
-            <joint name="sh_abd" type="hinge" axis="1 0 0.2" pos="0.01 0 0"/>
-            <inertial pos="0 0 -0.15" mass="2" diaginertia="0.02 0.021 0.003"/>
-            <body name="hand" pos="0 0 -0.3" quat="0.8 0 0.6 0">
-              <joint name="wrist" type="ball" pos="0 0.01 0.02"/>
-              <inertial pos="0.01 0 -0.05" mass="0.5" diaginertia="0.001 0.0012 0.0005"/>
-            </body>
-          </body>
-        </body>
-      </body>
-      <body name="leg" pos="0 -0.1 -0.1" euler="0.2 0 0">
-        <joint name="leg_slide" type="slide" axis="0 0 1" ref="-0.02"/>
-        <joint name="knee" type="hinge" axis="0 1 0" pos="0 0 -0.2" ref="-0.3"/>
-        <inertial pos="0 0 -0.3" mass="4" diaginertia="0.1 0.095 0.012"/>
-      </body>
-    </body>
-    <body name="flyer" pos="1 0 1">
-      <freejoint name="fly"/>
-      <inertial pos="0.05 -0.03 0.12" mass="4" fullinertia="0.2 0.15 0.1 0.01 0.02 -0.01"/>
-      <body name="flap" pos="0.2 0 0" quat="0.9 0.1 0.3 0.2">
-        <joint name="flap_z" type="hinge" axis="0.1 0 1" pos="0 0.1 0" ref="0.3"/>
-        <inertial pos="0.2 0.05 0" mass="1.5" diaginertia="0.03 0.04 0.05"/>
-      </body>
-    </body>
-  </worldbody>
-</mujoco>
-"""
-
-
-def _unit(v):
-    v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v)
-
-
-def _pure_rigid_body(m):
-    m.opt.disableflags |= (
-        mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
-        | mujoco.mjtDisableBit.mjDSBL_SPRING
-        | mujoco.mjtDisableBit.mjDSBL_DAMPER
-    )
-    m.dof_armature[:] = 0.0
-    m.body_gravcomp[:] = 0.0
-    return m
-
-
-def _random_states(m, n, rng):
-    """n random (q, qd, qdd) in MuJoCo's layout, stacked."""
-    out = []
-    for _ in range(n):
-        q = m.qpos0.copy()
-        for j in range(m.njnt):
-            a, t = m.jnt_qposadr[j], m.jnt_type[j]
-            if t == mujoco.mjtJoint.mjJNT_FREE:
-                q[a : a + 3] = rng.normal(0, 0.5, 3)
-                q[a + 3 : a + 7] = _unit(rng.normal(size=4))
-            elif t == mujoco.mjtJoint.mjJNT_BALL:
-                q[a : a + 4] = _unit(rng.normal(size=4))
-            else:
-                q[a] += rng.uniform(-1.2, 1.2)
-        out.append((q, rng.normal(0, 2.0, m.nv), rng.normal(0, 8.0, m.nv)))
-    return tuple(np.stack(x) for x in zip(*out, strict=True))
-
-
-def _mujoco(m, q, qd, qdd):
-    """tau and joint reactions (moment about the body origin, world frame) of one state."""
-    d = mujoco.MjData(m)
-    d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, qdd
-    mujoco.mj_inverse(m, d)
-    mujoco.mj_rnePostConstraint(m, d)
-    force = d.cfrc_int[1:, 3:].copy()
-    c = d.subtree_com[m.body_rootid[1:]]
-    moment = d.cfrc_int[1:, :3] + np.cross(c - d.xpos[1:], force)
-    return dict(tau=d.qfrc_inverse.copy(), joint_force=force, joint_moment=moment)
-
-
-def _err(got, ref):
-    got, ref = np.asarray(got), np.asarray(ref)
-    return float(np.abs(got - ref).max() / max(np.abs(ref).max(), 1e-300))
 
 
 def _both(skel, loads_body=None, dtype=None):
@@ -127,13 +42,13 @@ def _model(source):
         m = mujoco.MjModel.from_xml_path(source)
     else:
         m = mujoco.MjModel.from_xml_string(source)
-    return _pure_rigid_body(m)
+    return pure_rigid_body(m)
 
 
 @pytest.fixture
 def models(bench_models):
     return {
-        "tree": TREE_XML,
+        "tree": TREE_FLYER_XML,
         "planar8": str(bench_models / "planar8.xml"),
         "human44": str(bench_models / "human44.xml"),
     }
@@ -144,24 +59,24 @@ def test_matches_levels_and_mujoco(models, name):
     m = _model(models[name])
     skel = jaxbio.load_mjcf(m, warn=False)
     assert _unrolled.supports(skel)
-    q, qd, qdd = _random_states(m, 3, np.random.default_rng(7))
+    q, qd, qdd = random_states(m, 3, np.random.default_rng(7))
     unrolled, levels = _both(skel)(*map(jnp.asarray, (q, qd, qdd)))
     for field in FIELDS:
         got, ref = getattr(unrolled, field), getattr(levels, field)
         assert got.shape == ref.shape and got.dtype == ref.dtype
-        assert _err(got, ref) < 1e-13, (field, _err(got, ref))
+        assert rel_err(got, ref) < 1e-13, (field, rel_err(got, ref))
     for k in range(q.shape[0]):
-        ref = _mujoco(m, q[k], qd[k], qdd[k])
+        ref = mujoco_dynamics(m, q[k], qd[k], qdd[k], want_mass_matrix=False)
         for field, val in ref.items():
             got = getattr(unrolled, field)[k]
-            assert _err(got, val) < 1e-12, (field, _err(got, val))
+            assert rel_err(got, val) < 1e-12, (field, rel_err(got, val))
 
 
 def test_with_loads_matches_levels_and_jacobian_transpose():
-    m = _model(TREE_XML)
+    m = _model(TREE_FLYER_XML)
     skel = jaxbio.load_mjcf(m, warn=False)
     rng = np.random.default_rng(3)
-    q, qd, qdd = _random_states(m, 3, rng)
+    q, qd, qdd = random_states(m, 3, rng)
     bodies = (0, 2, 3, 6, 7)  # base (welded), frame (massless), arm, flyer (free), flap
     n = len(bodies)
     lf = rng.normal(0, 50, (3, n, 3))
@@ -170,7 +85,7 @@ def test_with_loads_matches_levels_and_jacobian_transpose():
     args = [jnp.asarray(x) for x in (q, qd, qdd, lf, lp, lm)]
     unrolled, levels = _both(skel, bodies)(*args)
     for field in FIELDS:
-        assert _err(getattr(unrolled, field), getattr(levels, field)) < 1e-13, field
+        assert rel_err(getattr(unrolled, field), getattr(levels, field)) < 1e-13, field
     # tau(loads) - tau(no loads) = -J^T f from mj_applyFT
     free, _ = _both(skel)(*args[:3])
     for k in range(3):
@@ -181,7 +96,7 @@ def test_with_loads_matches_levels_and_jacobian_transpose():
         qfrc = np.zeros(m.nv)
         for i, b in enumerate(bodies):
             mujoco.mj_applyFT(m, d, lf[k, i], lm[k, i], lp[k, i], b + 1, qfrc)
-        assert _err(unrolled.tau[k] - free.tau[k], -qfrc) < 1e-12
+        assert rel_err(unrolled.tau[k] - free.tau[k], -qfrc) < 1e-12
 
 
 SMALL_XML = """
@@ -205,7 +120,7 @@ def test_traced_skeleton_and_quasi_static():
     """A skeleton passed as a jit argument takes the unfolded path; quasi_static dispatches."""
     m = _model(SMALL_XML)
     skel = jaxbio.load_mjcf(m, warn=False)
-    q, qd, qdd = map(jnp.asarray, _random_states(m, 2, np.random.default_rng(5)))
+    q, qd, qdd = map(jnp.asarray, random_states(m, 2, np.random.default_rng(5)))
 
     def one(s, q, qd, qdd):
         z = jnp.zeros_like(qd)
@@ -219,27 +134,27 @@ def test_traced_skeleton_and_quasi_static():
     f = jax.jit(jax.vmap(one, (None, 0, 0, 0)), compiler_options=FAST_COMPILE)
     unrolled, levels, static, rest = f(skel, q, qd, qdd)
     for field in FIELDS:
-        assert _err(getattr(unrolled, field), getattr(levels, field)) < 1e-13, field
-        assert _err(getattr(static, field), getattr(rest, field)) < 1e-13, field
+        assert rel_err(getattr(unrolled, field), getattr(levels, field)) < 1e-13, field
+        assert rel_err(getattr(static, field), getattr(rest, field)) < 1e-13, field
 
 
 def test_float32_smoke(bench_models):
     m = _model(str(bench_models / "planar8.xml"))
     skel = jaxbio.load_mjcf(m, warn=False)
-    q, qd, qdd = _random_states(m, 4, np.random.default_rng(8))
+    q, qd, qdd = random_states(m, 4, np.random.default_rng(8))
     ref, _ = _both(skel)(*map(jnp.asarray, (q, qd, qdd)))
     s32 = skel.astype(jnp.float32)
     got, lev = _both(s32)(*(jnp.asarray(x, jnp.float32) for x in (q, qd, qdd)))
     for field in FIELDS:
         assert getattr(got, field).dtype == jnp.float32
-        assert _err(getattr(got, field), getattr(ref, field)) < 1e-5, field
-        assert _err(getattr(got, field), getattr(lev, field)) < 1e-5, field
+        assert rel_err(getattr(got, field), getattr(ref, field)) < 1e-5, field
+        assert rel_err(getattr(got, field), getattr(lev, field)) < 1e-5, field
 
 
 def test_gradient_matches_levels():
-    m = _model(TREE_XML)
+    m = _model(TREE_FLYER_XML)
     skel = jaxbio.load_mjcf(m, warn=False)
-    q, qd, qdd = _random_states(m, 2, np.random.default_rng(9))
+    q, qd, qdd = random_states(m, 2, np.random.default_rng(9))
     w = jnp.asarray(np.random.default_rng(1).normal(size=m.nv))
 
     def loss(q, qd, qdd, method):
@@ -252,7 +167,7 @@ def test_gradient_matches_levels():
 
     gu, gl = jax.jit(jax.vmap(both), compiler_options=FAST_COMPILE)(*map(jnp.asarray, (q, qd, qdd)))
     for a, b in zip(gu, gl, strict=True):
-        assert _err(a, b) < 1e-12
+        assert rel_err(a, b) < 1e-12
 
 
 def _custom_skeleton():
@@ -290,7 +205,7 @@ def test_other_joints_are_not_supported_and_auto_falls_back():
 
 
 def test_method_is_checked_and_auto_picks_the_engine(monkeypatch):
-    m = _model(TREE_XML)
+    m = _model(TREE_FLYER_XML)
     skel = jaxbio.load_mjcf(m, warn=False)
     q, z = skel.neutral_q(), jnp.zeros(skel.nv)
     with pytest.raises(ValueError, match="`method` must be one of .*'auto'.*got 'fast'"):
