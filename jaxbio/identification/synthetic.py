@@ -697,6 +697,10 @@ def _rotvec_from_R(R):
     return v * f
 
 
+# friction coefficient of the simulated floor (shoe on a laboratory floor: ~0.6-1.0)
+FRICTION = 0.8
+
+
 def _smooth_window(t, on, off, ramp):
     """Contact factor: smoothstep ramps of length ``ramp`` ending at on (up) and off (down)."""
     x_up = jnp.clip((t - on) / ramp, 0.0, 1.0)
@@ -774,6 +778,14 @@ def _dynamics(skel: Skeleton, cbody, d: _SimData, t, state):
     # the integrated motion agree exactly whatever the clamps did
     p0 = mo.p[0]
     F = W[:3].at[2].set(50.0 * jax.nn.softplus(W[2] / 50.0) + 1.0)
+    # Coulomb friction: the horizontal force stays inside the cone |F_h| <= mu F_z (a smooth
+    # squash that leaves forces well inside it nearly unchanged); without it, a demanded
+    # wrench near take-off pairs a vertical force of a few newtons with a horizontal one of
+    # tens, which no floor can apply
+    lim = FRICTION * F[2]
+    fh = jnp.sqrt(F[0] ** 2 + F[1] ** 2 + 1e-12)
+    x = fh / lim
+    F = F.at[:2].multiply(1.0 / (1.0 + x**4) ** 0.25)
     N = W[3:]
     dz = -p0[2]
     dy = (N[0] + dz * F[1]) / F[2]
