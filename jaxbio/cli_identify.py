@@ -151,6 +151,12 @@ SCHEMA = Table(
                 "masses": _opt(bool, True, "free segment masses (total fixed)"),
                 "com": _opt(bool, True, "free CoM offsets"),
                 "com_axes": _opt(str, "xyz", "free CoM axes (body frame)"),
+                "com_param": _opt(
+                    str,
+                    "moment",
+                    "free quantity of a CoM: first moment m c (moment) or offset",
+                    choices=("moment", "offset"),
+                ),
                 "inertia": _opt(
                     str, "scale", "inertia model", choices=("fixed", "scale", "cholesky")
                 ),
@@ -503,9 +509,14 @@ def prepare_kinematics(cfg, skel, trials, say, q_init=None):
         d = dict(tr)
         d.update(q=q, qd=qd, qdd=qdd, force=force, cop=cop, moment=moment)
         out.append(_trim(d, cfg["preprocess"]["trim"]))
+    how = (
+        "the generator's q, qd, qdd and loads"
+        if true_kin
+        else f"IK, {fc:g} Hz low-pass, spline derivatives"
+    )
     say(
-        f"kinematics: IK, {fc:g} Hz low-pass, spline derivatives, {cfg['preprocess']['trim']:g} s "
-        f"trimmed at both ends ({time.time() - t0:.1f} s)"
+        f"kinematics: {how}, {cfg['preprocess']['trim']:g} s trimmed at both ends "
+        f"({time.time() - t0:.1f} s)"
     )
     return out
 
@@ -570,6 +581,7 @@ def identify_segments(cfg, skel, trials, say, progress=True):
         masses=names if ic["masses"] else False,
         com=names if ic["com"] else False,
         com_axes=ic["com_axes"],
+        com_param=ic["com_param"],
         inertia=ic["inertia"],
         ntrial=batch.ntrial,
         ncontact=batch.ncontact if ic["estimate_ml"] else 0,

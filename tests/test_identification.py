@@ -188,9 +188,12 @@ def test_numerov_fourth_order():
 
 
 # ---- parameter map ------------------------------------------------------------------------
-def test_param_map_identity_total_mass_and_truth_roundtrip(mini):
+@pytest.mark.parametrize("com_param", ["moment", "offset"])
+def test_param_map_identity_total_mass_and_truth_roundtrip(mini, com_param):
     rng = np.random.default_rng(1)
-    pm = PM.param_map(mini, joint_centres=True, ntrial=2, ncontact=2, nbasis=5)
+    pm = PM.param_map(
+        mini, joint_centres=True, ntrial=2, ncontact=2, nbasis=5, com_param=com_param
+    )
     th = pm.init(mini)
     sk = pm.to_skeleton(th, mini)
     for k in ("mass", "com", "inertia", "body_pos", "marker_pos"):
@@ -200,7 +203,12 @@ def test_param_map_identity_total_mass_and_truth_roundtrip(mini):
     th2 = dict(th)
     th2["body"] = dict(th["body"])
     th2["body"]["mass"] = jnp.log(truth.mass / np.asarray(mini.mass))
-    th2["body"]["com"] = jnp.asarray((truth.com_ref - np.asarray(mini.com)) / 0.01)
+    m0, c0 = np.asarray(mini.mass)[:, None], np.asarray(mini.com)
+    if com_param == "moment":  # first moment in units of the base mass: m c / m0 - c0
+        d = truth.mass[:, None] * truth.com_ref / m0 - c0
+    else:
+        d = truth.com_ref - c0
+    th2["body"]["com"] = jnp.asarray(d / 0.01)
     th2["body"]["joint"] = jnp.asarray(truth.joint[list(pm.joint_bodies)] / 0.01)
     sk2 = pm.to_skeleton(th2, mini)
     for k in ("mass", "com", "inertia", "body_pos", "marker_pos"):

@@ -15,8 +15,14 @@ How each parameter is kept physical:
   the total less the bodies not freed), else ``m_i = m0_i exp(a_i)``; always positive. The softmax
   is invariant to adding a constant to every ``a_i``; :meth:`ParamMap.prior_residuals` adds one
   residual (the mean of ``a``) that pins this gauge without changing any physical quantity.
-- CoM offsets: metres, unconstrained, stored as ``(c - c0) / 0.01`` (centimetres) so that all
-  parameters have similar scales for first-order optimisers.
+- CoM offsets: ``com_param="moment"`` (default) frees the segment's first moment of mass
+  ``h = m c``, stored as ``d = h / m0 - c0`` in centimetres (``m0``, ``c0``: base mass and CoM),
+  so ``c = m0 (c0 + d) / m``; ``"offset"`` frees ``d = c - c0`` itself. The moment form makes
+  the CoM trajectory and the linear-momentum residuals *linear* in the parameters (they depend
+  on ``m`` and ``h``, not on ``c``), so Gauss-Newton converges in a few steps even along weakly
+  determined directions (a light segment's mass and CoM), where the bilinear ``m c`` of the
+  offset form makes a curved valley that damped steps crawl along. Centimetres give all
+  parameters similar scales for first-order optimisers.
 - inertia: ``"fixed"``, ``"scale"`` (the inertia about the CoM scales with the segment mass: fixed
   radii of gyration), or ``"cholesky"``: a log-Cholesky factor of the second-moment matrix
   ``S = int r r^T dm`` (about the CoM), ``I = tr(S) 1 - S``, which is positive-definite *and*
@@ -46,6 +52,7 @@ from ..skeleton import Skeleton
 
 _CM = 0.01  # storage unit of lengths in theta [m]
 INERTIA_MODES = ("fixed", "scale", "cholesky")
+COM_PARAMS = ("moment", "offset")
 
 
 class TrialParams(eqx.Module):
@@ -129,10 +136,13 @@ class ParamMap(eqx.Module):
     prior_inertia_sd: Array
     prior_joint_sd: Float[Array, "nbody 3"]
     prior_marker_sd: Array
+    com_param: str = eqx.field(static=True, default="moment")
 
     def __check_init__(self):
         if self.inertia not in INERTIA_MODES:
             raise ValueError(f"`inertia` must be one of {INERTIA_MODES}, got {self.inertia!r}")
+        if self.com_param not in COM_PARAMS:
+            raise ValueError(f"`com_param` must be one of {COM_PARAMS}, got {self.com_param!r}")
         if not set(self.com_axes) <= {0, 1, 2}:
             raise ValueError(f"`com_axes` must be a subset of (0, 1, 2), got {self.com_axes}")
 
@@ -212,9 +222,14 @@ class ParamMap(eqx.Module):
         """Segment CoM offsets in the *reference* body frame (before joint-centre moves) [m]."""
         c = base_skel.com
         if self.com_bodies and self.com_axes:
-            d = jnp.zeros((len(self.com_bodies), 3), c.dtype)
-            d = d.at[:, jnp.asarray(self.com_axes)].set(theta["body"]["com"] * _CM)
-            c = c.at[jnp.asarray(self.com_bodies)].add(d)
+            idx, ax = jnp.asarray(self.com_bodies), jnp.asarray(self.com_axes)
+            cf = c[idx]
+            new = cf[:, ax] + theta["body"]["com"] * _CM
+            if self.com_param == "moment" and self.mass_bodies:
+                # theta holds the first moment m c, in units of the base mass: c = m0 (c0 + d) / m
+                ratio = base_skel.mass[idx] / self.masses(theta, base_skel)[idx]
+                new = new * ratio[:, None]
+            c = c.at[idx].set(cf.at[:, ax].set(new))
         return c
 
     def joint_offsets(self, theta: dict, base_skel: Skeleton) -> Float[Array, "nbody 3"]:
@@ -446,6 +461,7 @@ def param_map(
     inertia_sd: float = 0.3,
     joint_sd: float = 0.02,
     marker_sd: float = 0.01,
+    com_param: str = "moment",
 ) -> ParamMap:
     """Build a :class:`ParamMap` for ``skel``.
 
@@ -468,6 +484,8 @@ def param_map(
         inertia_sd: prior SD of inertias relative to trace/3 (``"cholesky"`` only).
         joint_sd: prior SD of joint-centre offsets [m].
         marker_sd: prior SD of marker offsets [m].
+        com_param: ``"moment"`` (free first moment m c, the default) or ``"offset"`` (free CoM
+            offset); see the module docstring.
 
     Returns:
         The :class:`ParamMap`.
@@ -521,4 +539,5 @@ def param_map(
         prior_inertia_sd=jnp.asarray(inertia_sd, dt),
         prior_joint_sd=jnp.full((skel.nbody, 3), joint_sd, dt),
         prior_marker_sd=jnp.asarray(marker_sd, dt),
+        com_param=com_param,
     )
