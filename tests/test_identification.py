@@ -191,9 +191,7 @@ def test_numerov_fourth_order():
 @pytest.mark.parametrize("com_param", ["moment", "offset"])
 def test_param_map_identity_total_mass_and_truth_roundtrip(mini, com_param):
     rng = np.random.default_rng(1)
-    pm = PM.param_map(
-        mini, joint_centres=True, ntrial=2, ncontact=2, nbasis=5, com_param=com_param
-    )
+    pm = PM.param_map(mini, joint_centres=True, ntrial=2, ncontact=2, nbasis=5, com_param=com_param)
     th = pm.init(mini)
     sk = pm.to_skeleton(th, mini)
     for k in ("mass", "com", "inertia", "body_pos", "marker_pos"):
