@@ -517,6 +517,10 @@ def test_synthetic_trials_are_consistent(mini):
             mo, jnp.asarray(tr["force"]), jnp.asarray(tr["cop"]), jnp.asarray(tr["moment"])
         )
         assert np.abs(np.asarray(r)).max() < 1e-8
+        # ground reactions inside the friction cone |F_h| <= mu F_z, vertical force >= 0
+        f = np.asarray(tr["force"])
+        assert (f[..., 2] >= 0).all()
+        assert (np.hypot(f[..., 0], f[..., 1]) <= S.FRICTION * f[..., 2] + 1e-9).all()
         # flight: no load, CoM acceleration = gravity
         flight = tr["contact"].sum(1) == 0
         if flight.any():
