@@ -22,7 +22,6 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 __all__ = ["Gap", "fill_gaps", "find_gaps", "gap_report"]
 
@@ -176,6 +175,8 @@ def fill_gaps(
             if method == "linear" or len(tv) < 4:
                 vals = np.stack([np.interp(tq, tv, xv[:, c]) for c in range(xv.shape[1])], -1)
             else:
+                from scipy.interpolate import CubicSpline
+
                 vals = CubicSpline(tv, xv, axis=0, bc_type="not-a-knot")(tq)
             out[tq, m] = vals
     return out[:, 0] if single else out

@@ -35,8 +35,6 @@ The functions act on whole trajectories (time on axis 0) on the host, before the
 import math
 
 import numpy as np
-import scipy.interpolate
-import scipy.signal
 
 from .signals import derivatives
 
@@ -119,6 +117,8 @@ class NaturalSpline:
         self.t = tt
         self.degree = degree
         self.half_order = m
+        import scipy.interpolate
+
         self._spline = scipy.interpolate.make_interp_spline(tt, xx, k=degree, bc_type=bc, axis=0)
         # value and derivatives 0..m-1 at both ends, for the Taylor continuation
         self._left = [self._spline(tt[0], nu=k) for k in range(m)]
@@ -206,6 +206,8 @@ def _butterworth3_coefficients(dt: float, cutoff: float) -> tuple[np.ndarray, np
 
 def _one_pass(b: np.ndarray, a: np.ndarray, s: np.ndarray) -> np.ndarray:
     """y[i] = s[i] for i < 3, then the difference equation; columns on axis 1."""
+    import scipy.signal
+
     y = np.empty_like(s)
     y[:3] = s[:3]
     if s.shape[0] > 3:

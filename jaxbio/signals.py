@@ -19,7 +19,6 @@ Conventions:
 import math
 
 import numpy as np
-import scipy.signal
 
 __all__ = ["derivative", "derivatives", "lowpass", "lowpass_design_cutoff", "resample"]
 
@@ -155,6 +154,8 @@ def lowpass(
     _check_finite(arr, "x")
     n = arr.shape[ax]
     fd = lowpass_design_cutoff(cutoff, rate, order) if correct_double_pass else cutoff
+    import scipy.signal  # here, not at import: it costs ~2 s of start-up
+
     sos = scipy.signal.butter(order, fd, btype="low", fs=rate, output="sos")
     min_pad = 3 * (2 * len(sos) + 1 - min((sos[:, 2] == 0).sum(), (sos[:, 5] == 0).sum()))
     if padlen is None:

@@ -36,7 +36,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 
 from . import anthropometry
 from .joints import Hinge, Slide
@@ -702,6 +701,8 @@ def seated_posture(
     q_init[ji["knee"]] = math.pi / 2
     q_init[ji["shoulder"]] = -shoulder_flexion
     q_init[ji["elbow"]] = -elbow_flexion
+    import scipy.optimize
+
     sol = scipy.optimize.least_squares(
         lambda v: evaluate(v)[0],
         q_init,
