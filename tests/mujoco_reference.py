@@ -88,8 +88,11 @@ def pure_rigid_body(m):
     return m
 
 
-def random_state(m, rng):
-    """A random (q, qd, qdd) in MuJoCo's layout: unit quaternions, joints away from qpos0."""
+def random_state(m, rng, qdd_scale=8.0):
+    """A random (q, qd, qdd) in MuJoCo's layout: unit quaternions, joints away from qpos0.
+
+    qd ~ N(0, 2) and qdd ~ N(0, ``qdd_scale``) per degree of freedom.
+    """
     q = m.qpos0.copy()
     for j in range(m.njnt):
         a, t = m.jnt_qposadr[j], m.jnt_type[j]
@@ -100,7 +103,7 @@ def random_state(m, rng):
             q[a : a + 4] = unit(rng.normal(size=4))
         else:
             q[a] += rng.uniform(-1.2, 1.2)
-    return q, rng.normal(0, 2.0, m.nv), rng.normal(0, 8.0, m.nv)
+    return q, rng.normal(0, 2.0, m.nv), rng.normal(0, qdd_scale, m.nv)
 
 
 def random_states(m, n, rng):

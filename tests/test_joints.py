@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from mujoco_reference import rel_err, unit
 
 import jaxbio
 from jaxbio import Ball, CustomJoint, Free, Hinge, Skeleton, Slide
@@ -19,18 +20,8 @@ def jit(f):
     return jax.jit(f, compiler_options=FAST_COMPILE)
 
 
-def _unit(v):
-    v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v)
-
-
-def _rel(got, ref):
-    got, ref = np.asarray(got), np.asarray(ref)
-    return float(np.abs(got - ref).max() / max(np.abs(ref).max(), 1e-300))
-
-
 RNG = np.random.default_rng(77)
-R_BEFORE = np.asarray(sp.quat_to_matrix(jnp.asarray(_unit([0.9, 0.2, -0.3, 0.1]))))
+R_BEFORE = np.asarray(sp.quat_to_matrix(jnp.asarray(unit([0.9, 0.2, -0.3, 0.1]))))
 P_BEFORE = np.array([0.3, -0.1, 0.8])
 
 
@@ -38,7 +29,7 @@ P_BEFORE = np.array([0.3, -0.1, 0.8])
 
 
 def test_hinge_keeps_its_anchor_and_rotates_by_q_minus_ref():
-    axis, anchor = _unit([0.2, 1.0, -0.3]), np.array([0.05, 0.02, -0.1])
+    axis, anchor = unit([0.2, 1.0, -0.3]), np.array([0.05, 0.02, -0.1])
     j = Hinge("h", axis=axis, anchor=anchor, ref=0.4)
     R, p = j.frame(jnp.asarray([1.1]), jnp.asarray(R_BEFORE), jnp.asarray(P_BEFORE))
     np.testing.assert_allclose(p + R @ anchor, P_BEFORE + R_BEFORE @ anchor, atol=1e-15)
@@ -49,7 +40,7 @@ def test_hinge_keeps_its_anchor_and_rotates_by_q_minus_ref():
 
 
 def test_slide_translates_along_its_axis_by_q_minus_ref():
-    axis = _unit([1.0, 0.5, 0.2])
+    axis = unit([1.0, 0.5, 0.2])
     j = Slide("s", axis=axis, anchor=np.zeros(3), ref=-0.2)
     R, p = j.frame(jnp.asarray([0.3]), jnp.asarray(R_BEFORE), jnp.asarray(P_BEFORE))
     np.testing.assert_allclose(R, R_BEFORE, atol=0)
@@ -58,7 +49,7 @@ def test_slide_translates_along_its_axis_by_q_minus_ref():
 
 def test_ball_keeps_its_anchor_and_composes_the_quaternion():
     anchor = np.array([0.0, 0.03, 0.05])
-    quat = _unit(RNG.normal(size=4))
+    quat = unit(RNG.normal(size=4))
     j = Ball("b", anchor=anchor)
     R, p = j.frame(jnp.asarray(quat), jnp.asarray(R_BEFORE), jnp.asarray(P_BEFORE))
     np.testing.assert_allclose(R, R_BEFORE @ np.asarray(sp.quat_to_matrix(quat)), atol=1e-15)
@@ -67,7 +58,7 @@ def test_ball_keeps_its_anchor_and_composes_the_quaternion():
 
 
 def test_free_joint_places_the_body_in_the_world():
-    quat = _unit(RNG.normal(size=4))
+    quat = unit(RNG.normal(size=4))
     q = np.concatenate([[0.1, 0.2, 0.3], quat])
     R, p = Free("f").frame(jnp.asarray(q), jnp.asarray(R_BEFORE), jnp.asarray(P_BEFORE))
     np.testing.assert_allclose(R, sp.quat_to_matrix(quat), atol=1e-15)
@@ -91,21 +82,21 @@ def _universal_transform(q, p):
     return R, p["anchor"] - sp.matvec(R, p["anchor"])
 
 
-MID_AXIS, MID_ANCHOR, MID_REF = _unit([0.3, 1.0, 0.2]), np.array([0.02, -0.01, 0.04]), 0.25
+MID_AXIS, MID_ANCHOR, MID_REF = unit([0.3, 1.0, 0.2]), np.array([0.02, -0.01, 0.04]), 0.25
 TIP_A1, TIP_A2, TIP_ANCHOR = (
-    _unit([1.0, 0.0, 0.2]),
-    _unit([0.0, 1.0, -0.1]),
+    unit([1.0, 0.0, 0.2]),
+    unit([0.0, 1.0, -0.1]),
     np.array([0.0, 0.01, 0.03]),
 )
 
 
-SIDE_AXIS, SIDE_ANCHOR = _unit([0.0, 0.4, 1.0]), np.array([0.01, 0.0, -0.02])
+SIDE_AXIS, SIDE_ANCHOR = unit([0.0, 0.4, 1.0]), np.array([0.01, 0.0, -0.02])
 
 
 def _chain(custom: bool) -> Skeleton:
     """A slide base carrying two branches; the custom version has a CustomJoint hinge next to a
     Hinge at depth 1 and two different CustomJoints side by side at depth 2."""
-    side = Hinge("side", axis=_unit([1.0, 0.0, 0.3]), anchor=np.array([0.0, 0.02, 0.0]))
+    side = Hinge("side", axis=unit([1.0, 0.0, 0.3]), anchor=np.array([0.0, 0.02, 0.0]))
     if custom:
         mid = CustomJoint(
             "mid",
@@ -145,7 +136,7 @@ def _chain(custom: bool) -> Skeleton:
         body_names=("base", "mid", "side", "tip", "side_tip"),
         parent=(-1, 0, 0, 1, 2),
         joints=(
-            Slide("base_x", axis=_unit([1.0, 0.3, 0.0]), anchor=np.zeros(3)),
+            Slide("base_x", axis=unit([1.0, 0.3, 0.0]), anchor=np.zeros(3)),
             mid,
             side,
             *tip,
@@ -169,7 +160,7 @@ def _chain(custom: bool) -> Skeleton:
         body_pos=np.array(
             [[0.0, 0.0, 1.0], [0.1, 0.0, -0.3], [0.0, -0.2, 0.1], [0.0, 0.05, -0.35], [0, 0, -0.2]]
         ),
-        body_quat=np.stack([_unit(rng.normal(size=4)) for _ in range(5)]),
+        body_quat=np.stack([unit(rng.normal(size=4)) for _ in range(5)]),
         gravity=np.array([0.1, 0.0, -9.81]),
     )
 
@@ -221,7 +212,7 @@ def test_custom_joint_reproduces_hinges(hinge_vs_custom, field):
             x, y = getattr(a["kin"], field), getattr(b["kin"], field)
         else:
             x, y = getattr(a["res"], field), getattr(b["res"], field)
-        worst = max(worst, _rel(y, x))
+        worst = max(worst, rel_err(y, x))
     assert worst < 1e-13, (field, worst)
 
 
@@ -250,7 +241,7 @@ def _knee_skeleton() -> Skeleton:
         joints=(
             Hinge("hip", axis=np.array([0.0, 1.0, 0.0]), anchor=np.zeros(3)),
             knee,
-            Hinge("ankle", axis=_unit([0.1, 1.0, 0.0]), anchor=np.array([0.0, 0.0, 0.01])),
+            Hinge("ankle", axis=unit([0.1, 1.0, 0.0]), anchor=np.array([0.0, 0.0, 0.01])),
         ),
         joint_body=(0, 1, 2),
         mass=np.array([7.0, 3.0, 1.0]),
@@ -259,7 +250,7 @@ def _knee_skeleton() -> Skeleton:
             [np.diag(d) for d in ([0.1, 0.1, 0.02], [0.04, 0.04, 0.005], [0.002, 0.004, 0.004])]
         ),
         body_pos=np.array([[0.0, 0.1, 0.9], [0.0, 0.0, -0.42], [0.0, 0.0, -0.4]]),
-        body_quat=np.stack([[1.0, 0, 0, 0], _unit([1.0, 0.05, 0.0, 0.02]), [1.0, 0, 0, 0]]),
+        body_quat=np.stack([[1.0, 0, 0, 0], unit([1.0, 0.05, 0.0, 0.02]), [1.0, 0, 0, 0]]),
     )
 
 
@@ -320,8 +311,8 @@ def test_coupled_joint_velocities_are_derivatives_of_positions(knee):
     w_fd = 0.5 * np.stack(
         [W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], -1
     )
-    assert _rel(kin.linear_velocity, v_fd) < 5e-8
-    assert _rel(kin.angular_velocity, w_fd) < 5e-8
+    assert rel_err(kin.linear_velocity, v_fd) < 5e-8
+    assert rel_err(kin.angular_velocity, w_fd) < 5e-8
 
 
 def test_coupled_joint_accelerations_are_second_derivatives_of_positions(knee):
@@ -330,7 +321,7 @@ def test_coupled_joint_accelerations_are_second_derivatives_of_positions(knee):
     kin = out["kin"]
     h = H_FD
     a_fd = (pp - 2 * p0 + pm) / h**2
-    assert _rel(kin.linear_acceleration, a_fd) < 1e-6
+    assert rel_err(kin.linear_acceleration, a_fd) < 1e-6
     # R'' = ([alpha]x + [w]x^2) R, so alpha = vee(R'' R^T - [w]x^2)
     Rdd = np.asarray((Rp - 2 * R0 + Rm) / h**2)
     w = np.asarray(kin.angular_velocity)
@@ -339,12 +330,12 @@ def test_coupled_joint_accelerations_are_second_derivatives_of_positions(knee):
     al_fd = 0.5 * np.stack(
         [A[:, 2, 1] - A[:, 1, 2], A[:, 0, 2] - A[:, 2, 0], A[:, 1, 0] - A[:, 0, 1]], -1
     )
-    assert _rel(kin.angular_acceleration, al_fd) < 1e-6
+    assert rel_err(kin.angular_acceleration, al_fd) < 1e-6
 
 
 def test_coupled_joint_dynamics_match_euler_lagrange(knee):
     _, out = knee
-    assert _rel(out["tau"], out["tau_lagrange"]) < 1e-12
+    assert rel_err(out["tau"], out["tau_lagrange"]) < 1e-12
 
 
 def test_custom_joint_neutral_and_sizes():

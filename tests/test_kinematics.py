@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 from jax.test_util import check_jvp, check_vjp
+from mujoco_reference import random_state, rel_err
 
 import jaxbio
 from jaxbio._xla import fast_compile_options
@@ -80,6 +81,8 @@ ARM_XML = """
 """
 
 NSTATE = 4
+# qdd ~ N(0, 5), not the shared default of 8: the states these tolerances were set on
+QDD_SCALE = 5.0
 
 
 # Compilation dominates the run time of these tests.
@@ -99,23 +102,6 @@ def check_grads(g, args):
     vjp = jit(lambda a, ct: jax.vjp(g, *a)[1](ct))
     check_jvp(f, jvp, args)
     check_vjp(f, lambda *a: (f(*a), lambda ct: vjp(a, ct)), args)
-
-
-def random_state(m, rng):
-    """A random (q, qd, qdd) in MuJoCo's layout: unit quaternions, joints away from qpos0."""
-    q = m.qpos0.copy()
-    for j in range(m.njnt):
-        a, t = m.jnt_qposadr[j], m.jnt_type[j]
-        if t == mujoco.mjtJoint.mjJNT_FREE:
-            q[a : a + 3] = rng.normal(0, 0.5, 3)
-            v = rng.normal(size=4)
-            q[a + 3 : a + 7] = v / np.linalg.norm(v)
-        elif t == mujoco.mjtJoint.mjJNT_BALL:
-            v = rng.normal(size=4)
-            q[a : a + 4] = v / np.linalg.norm(v)
-        else:
-            q[a] += rng.uniform(-1.2, 1.2)
-    return q, rng.normal(0, 2.0, m.nv), rng.normal(0, 5.0, m.nv)
 
 
 def mujoco_kinematics(m, q, qd, qdd):
@@ -148,12 +134,6 @@ def mujoco_kinematics(m, q, qd, qdd):
     )
 
 
-def _err(got, ref):
-    """Max abs error relative to the max abs reference value."""
-    got, ref = np.asarray(got), np.asarray(ref)
-    return float(np.abs(got - ref).max() / max(np.abs(ref).max(), 1e-300))
-
-
 def _everything(skel, q, qd, qdd):
     """All kinematic outputs of one frame, so that each model compiles one program."""
     kin = jaxbio.forward_kinematics(skel, q, qd, qdd)
@@ -183,7 +163,7 @@ def mix():
     m = mujoco.MjModel.from_xml_string(MIX_XML)
     skel = jaxbio.load_mjcf(m)
     rng = np.random.default_rng(7)
-    states = [random_state(m, rng) for _ in range(NSTATE)]
+    states = [random_state(m, rng, QDD_SCALE) for _ in range(NSTATE)]
     q0, qd0, qdd0 = states[0]
     for t in (-H_FD, H_FD):
         qt = q0.copy()
@@ -223,7 +203,7 @@ def test_matches_mujoco(mix, field):
     _, skel, _, out, ref = mix
     got = _got(skel, out, field)
     assert got.shape == ref[field].shape, field
-    assert _err(got, ref[field]) < 1e-12, (field, _err(got, ref[field]))
+    assert rel_err(got, ref[field]) < 1e-12, (field, rel_err(got, ref[field]))
 
 
 def test_world_sites_are_not_markers(mix):
@@ -247,10 +227,10 @@ def test_velocities_and_accelerations_are_time_derivatives_of_poses(mix):
     )
     # angular acceleration: central difference of the angular velocities at -h and +h
     al_fd = (kin.angular_velocity[ip] - kin.angular_velocity[im]) / (2 * h)
-    assert _err(kin.linear_velocity[i0], v_fd) < 5e-8
-    assert _err(kin.angular_velocity[i0], w_fd) < 5e-8
-    assert _err(kin.linear_acceleration[i0], a_fd) < 1e-7
-    assert _err(kin.angular_acceleration[i0], al_fd) < 5e-8
+    assert rel_err(kin.linear_velocity[i0], v_fd) < 5e-8
+    assert rel_err(kin.angular_velocity[i0], w_fd) < 5e-8
+    assert rel_err(kin.linear_acceleration[i0], a_fd) < 1e-7
+    assert rel_err(kin.angular_acceleration[i0], al_fd) < 5e-8
 
 
 def test_body_jacobian_matches_mujoco_and_velocities(mix):
@@ -266,7 +246,7 @@ def test_body_jacobian_matches_mujoco_and_velocities(mix):
         Jw, Jv = out["J_foot"][0][k], out["J_foot"][1][k]
         jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         mujoco.mj_jac(m, d, jacp, jacr, d.xipos[b + 1], b + 1)
-        assert _err(Jv, jacp) < 1e-12 and _err(Jw, jacr) < 1e-12
+        assert rel_err(Jv, jacp) < 1e-12 and rel_err(Jw, jacr) < 1e-12
         # J qd is the velocity of the point
         offset = kin.rotation[k, b] @ np.asarray(skel.com[b])
         v_point = kin.linear_velocity[k, b] + np.cross(kin.angular_velocity[k, b], offset)
@@ -319,7 +299,7 @@ def arm():
     m = mujoco.MjModel.from_xml_string(ARM_XML)
     skel = jaxbio.load_mjcf(m)
     rng = np.random.default_rng(3)
-    q, qd, _ = random_state(m, rng)
+    q, qd, _ = random_state(m, rng, QDD_SCALE)
     d = mujoco.MjData(m)
     d.qpos[:] = q
     mujoco.mj_kinematics(m, d)
