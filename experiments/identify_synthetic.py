@@ -28,15 +28,23 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--noise-free",
         action="store_true",
-        help="no noise, generator kinematics, negligible priors: checks consistency",
+        help="consistency check: no noise, the generator's kinematics and ML force, 1 kHz "
+        "samples, negligible priors (recovers masses > 2 kg to ~1e-5)",
     )
     ap.add_argument("--out", default=None)
     ap.add_argument("--set", action="append", default=[])
     args = ap.parse_args(argv)
     sets = list(args.set)
     if args.noise_free:
-        sets += [
+        # 1 kHz: at 250 Hz the sampled landing transients integrate to the true CoM only
+        # within ~3e-5 m, which biases the estimates at the noise-free weights; the ML force
+        # is taken as measured because its spline basis cannot represent the generator's
+        # exactly (add --set identify.estimate_ml=true to include it)
+        sets = [
             "synthetic.noise=false",
+            "synthetic.use_true_kinematics=true",
+            "synthetic.rate=1000",
+            "identify.estimate_ml=false",
             "weights.prior=1e-8",
             "kinematics.prior_weight=1e-8",
             "preprocess.cutoff=0.0",
@@ -46,6 +54,7 @@ def main(argv=None) -> int:
             "weights.smooth=1e-6",
             "optimiser.tol=1e-14",
             "optimiser.steps=80",
+            *sets,
         ]
     cfg = cli_identify.load_config(args.config, sets)
     out = Path(
