@@ -218,8 +218,11 @@ class ParamMap(eqx.Module):
             mf = (self.total_mass - fixed) * jax.nn.softmax(jnp.log(m0) + a)
         return m.at[idx].set(mf)
 
-    def coms(self, theta: dict, base_skel: Skeleton) -> Float[Array, "nbody 3"]:
-        """Segment CoM offsets in the *reference* body frame (before joint-centre moves) [m]."""
+    def coms(self, theta: dict, base_skel: Skeleton, mass=None) -> Float[Array, "nbody 3"]:
+        """Segment CoM offsets in the *reference* body frame (before joint-centre moves) [m].
+
+        ``mass``: the masses of ``theta`` when the caller has them (else recomputed).
+        """
         c = base_skel.com
         if self.com_bodies and self.com_axes:
             idx, ax = jnp.asarray(self.com_bodies), jnp.asarray(self.com_axes)
@@ -227,7 +230,8 @@ class ParamMap(eqx.Module):
             new = cf[:, ax] + theta["body"]["com"] * _CM
             if self.com_param == "moment" and self.mass_bodies:
                 # theta holds the first moment m c, in units of the base mass: c = m0 (c0 + d) / m
-                ratio = base_skel.mass[idx] / self.masses(theta, base_skel)[idx]
+                m = self.masses(theta, base_skel) if mass is None else mass
+                ratio = base_skel.mass[idx] / m[idx]
                 new = new * ratio[:, None]
             c = c.at[idx].set(cf.at[:, ax].set(new))
         return c
@@ -266,7 +270,7 @@ class ParamMap(eqx.Module):
             A Skeleton with the same topology and the identified numbers.
         """
         m = self.masses(theta, base_skel)
-        com = self.coms(theta, base_skel)
+        com = self.coms(theta, base_skel, m)
         J = self.inertias(theta, base_skel, m)
         body_pos = base_skel.body_pos
         marker_pos = base_skel.marker_pos
