@@ -571,3 +571,48 @@ def test_prior_conflicts_are_flagged(mini):
     assert flags[1].startswith("com[trunk].z") and "+3.5 prior SDs" in flags[1]
     assert rows[0]["prior_z"] == pytest.approx(0.5)
     assert "prior_z" not in rows[3]
+
+
+def test_mass_transfer_across_a_joint_is_invisible_to_linear_momentum(mini):
+    """With CoMs free, moving mass d from a child to its parent at the joint centre (the
+    parent's first moment gains d times the joint position) leaves the whole-body CoM and the
+    linear momentum balance unchanged for any motion: CoM trajectories alone cannot separate
+    the masses of jointed segments; only the angular momentum balance (through the mass-scaled
+    inertia) can."""
+    rng = np.random.default_rng(3)
+    _, q, qd, qdd = _random_state(mini, rng, 40)
+    child = mini.body_index("r_shank")
+    parent = mini.parent[child]
+    (joint,) = [j for j, b in zip(mini.joints, mini.joint_body, strict=True) if b == child]
+    anchor_child = np.asarray(joint.anchor)
+    # joint centre in the parent frame: the child origin plus its rotated anchor (q-independent
+    # for a hinge about its own anchor)
+    R_c = np.asarray(jaxbio.spatial.quat_to_matrix(mini.body_quat[child]))
+    anchor_parent = np.asarray(mini.body_pos[child]) + R_c @ anchor_child
+    d = 0.7
+    m = np.asarray(mini.mass).copy()
+    h = m[:, None] * np.asarray(mini.com)
+    m[child] -= d
+    m[parent] += d
+    h[child] -= d * anchor_child
+    h[parent] += d * anchor_parent
+    moved = eqx.tree_at(
+        lambda s: (s.mass, s.com), mini, (jnp.asarray(m), jnp.asarray(h / m[:, None]))
+    )
+
+    def run(sk):
+        mo = jax.vmap(lambda a, b, c: L.body_motion(sk, a, b, c))(
+            jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)
+        )
+        z = jnp.zeros((1, 3), q.dtype)
+        res = jax.vmap(lambda mm: L.momentum_residual(sk, mm, z, z, z))(mo)
+        return L.segment_com(sk, mo)[1], res
+
+    com0, r0 = run(mini)
+    com1, r1 = run(moved)
+    np.testing.assert_allclose(com1, com0, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(r1[:, :3], r0[:, :3], rtol=0, atol=1e-10)
+    # the angular balance does see it (inertias kept), but weakly: moving 20 % of the shank's
+    # mass changes it by ~0.2 N m in this motion, against moments of ~100 N m
+    dn = np.max(np.abs(np.asarray(r1[:, 3:] - r0[:, 3:])))
+    assert 0.05 < dn < 0.01 * np.max(np.abs(np.asarray(r0[:, 3:])))
