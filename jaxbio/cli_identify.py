@@ -78,6 +78,15 @@ SCHEMA = Table(
                     item=str,
                 ),
                 "rate": _opt(float, 250.0, "sample rate [Hz]", positive=True),
+                "excitation": _opt(
+                    float,
+                    0.08,
+                    "amplitude of the random joint motion added to every trial [rad]",
+                    minimum=0.0,
+                ),
+                "excitation_hz": _opt(
+                    float, 1.5, "highest frequency of that random motion [Hz]", positive=True
+                ),
                 "mass_rel": _opt(
                     float, 0.2, "true masses differ by up to this fraction", minimum=0.0
                 ),
@@ -403,7 +412,10 @@ def synthetic_data(cfg, base, say):
         com_abs=sc["com_abs"],
         joint_range=tuple(sc["joint_range"]),
     )
-    designs = [syn.design(k, base, rng) for k in sc["trials"]]
+    designs = [
+        syn.design(k, base, rng, amp=sc["excitation"], fmax=sc["excitation_hz"])
+        for k in sc["trials"]
+    ]
     trials = syn.simulate(
         truth.skeleton,
         designs,

@@ -190,3 +190,14 @@ def test_validate_generic_schema():
         validate({}, schema, source="x.toml")
     with pytest.raises(ConfigError, match="`b`: expected a table"):
         validate({"b": 3}, schema)
+
+
+def test_identify_config_choices_match_the_library():
+    """The `jaxbio identify` schema lists choices without importing the JAX code; they must
+    stay the ones the parameter map accepts."""
+    from jaxbio.cli_identify import SCHEMA
+    from jaxbio.identification import params
+
+    ident = SCHEMA.entries["identify"].entries
+    assert ident["com_param"].choices == params.COM_PARAMS
+    assert ident["inertia"].choices == params.INERTIA_MODES

@@ -389,15 +389,20 @@ def _flat_feet(J, pitch):
         )
 
 
-def _extras(J, rng, t, amp, legs=True):
+def _extras(J, rng, t, amp, legs=True, fmax=1.5):
     leg = ("hip_flex", "knee_flex", "ankle_flex", "hip_add")
     for name in J.idx:
         if legs or not name.endswith(leg):
-            J.set(name, _random_motion(rng, t, amp), add=True)
+            J.set(name, _random_motion(rng, t, amp, fmax), add=True)
 
 
 def design(
-    kind: str, skel: Skeleton, rng: np.random.Generator, *, amp: float = 0.08
+    kind: str,
+    skel: Skeleton,
+    rng: np.random.Generator,
+    *,
+    amp: float = 0.08,
+    fmax: float = 1.5,
 ) -> TrialDesign:
     """A designed trial of ``kind`` for a human-like skeleton (human44 joint names).
 
@@ -408,7 +413,7 @@ def design(
     over a slow bow: a calibration movement for the trunk and head segments), ``"stand"``
     (random motion while standing).
     Timings and amplitudes are randomised by ``rng``; ``amp`` [rad] scales the random joint
-    motion added everywhere (excitation).
+    motion added everywhere (excitation), ``fmax`` [Hz] is its highest frequency.
     """
     g = 9.81
     Lt, Ls, za, hw = _leg(skel)
@@ -474,7 +479,7 @@ def design(
                 f"{sd}_elbow_flex",
                 keyframes(t, kt, [-0.2, -0.2, -0.1, -0.5, -1.3 if somer else -0.4]),
             )
-        _extras(J, rng, t, amp, legs=False)
+        _extras(J, rng, t, amp, legs=False, fmax=fmax)
         # feet: at the origin until take-off, moving smoothly to the landing spot in flight
         land_xy = np.array([0.02 + vx * T_f, 0.0])
         w = smoothstep((t - t_to) / max(T_f - 0.05, 0.05))
@@ -574,7 +579,7 @@ def design(
             J.set("lumbar_bend", 0.15 * np.sin(2 * np.pi * f * t + 1.0))
             J.set("r_shoulder_abd", -0.4 - 0.3 * np.sin(2 * np.pi * f * t))
             J.set("l_shoulder_abd", 0.4 - 0.3 * np.sin(2 * np.pi * f * t))
-        _extras(J, rng, t, amp if kind != "stand" else 2 * amp, legs=False)
+        _extras(J, rng, t, amp if kind != "stand" else 2 * amp, legs=False, fmax=fmax)
         euler = np.stack([roll, pitch, np.zeros_like(t)], 1)
         x, z = _stance_root(skel, J, pitch, 0.0)
         pos = np.stack([x, ypos, z], 1)
@@ -628,7 +633,7 @@ def design(
             J.set(f"{sd}_shoulder_flex", 0.35 * np.sin(ph + (0.0 if sd == "r" else np.pi)))
             J.set(f"{sd}_elbow_flex", -0.4 - 0.15 * np.sin(ph + (0.0 if sd == "r" else np.pi)))
         J.set("lumbar_rot", -0.8 * yaw)
-        _extras(J, rng, t, 0.5 * amp, legs=False)
+        _extras(J, rng, t, 0.5 * amp, legs=False, fmax=fmax)
         euler = np.stack([roll, pitch, yaw], 1)
         cw = [
             [(a if a > 0 else -1.0, b) for a, b in windows[sd] if b > 0 and a < dur]
