@@ -702,7 +702,7 @@ def _configure_jax(cache: bool) -> None:
         try:
             Path(folder).mkdir(parents=True, exist_ok=True)
             jax.config.update("jax_compilation_cache_dir", folder)
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         except OSError:
             pass  # an unwritable cache folder only costs the compilation
 

@@ -523,7 +523,11 @@ def _check_weights(weights, nframe, nmarker, dtype):
         wn = np.asarray(w)
         if np.isnan(wn).any() or (wn < 0).any():
             raise ValueError("`weights` must be finite and >= 0 (0 disables a marker)")
-    return jnp.broadcast_to(w, (nframe, nmarker))
+    return (
+        np.broadcast_to(np.asarray(w), (nframe, nmarker))
+        if not isinstance(w, jax.core.Tracer)
+        else jnp.broadcast_to(w, (nframe, nmarker))
+    )
 
 
 def _check_tasks(skel, tasks, nframe, dtype):
@@ -841,13 +845,13 @@ def inverse_kinematics(
         raise ValueError("`marker_targets` has no frames (shape[0] == 0)")
     w = _check_weights(weights, nframe, nmarker, dtype)
     cv, cw = _check_tasks(skel, coordinate_tasks, nframe, dtype)
-    q0 = skel.neutral_q(dtype) if q0 is None else jnp.asarray(q0, dtype)
+    q0 = np.asarray(skel.neutral_q(dtype) if q0 is None else q0, dtype=dtype)
     if q0.shape not in ((skel.nq,), (nframe, skel.nq)):
         raise ValueError(
             f"`q0` must have shape (nq,) = ({skel.nq},) or (nframe, nq) = ({nframe}, "
             f"{skel.nq}), got {q0.shape}"
         )
-    q0 = jnp.broadcast_to(q0, (nframe, skel.nq))
+    q0 = np.broadcast_to(np.asarray(q0), (nframe, skel.nq))
     lo, hi = _check_bounds(skel, lower, upper, dtype)
     st = _structure(skel, _as_mask(skel, locked, "locked"))
     if int(max_iter) < 1:
@@ -859,49 +863,55 @@ def inverse_kinematics(
         raise ValueError(f"`init` must be 'multi', 'tree', 'root' or 'q0', got {init!r}")
     table = _stage_table(skel, st)
     nfree = len(st.free_v)
+    # the frames are assembled, sliced into blocks and the results joined on the host (numpy):
+    # done with jax.numpy, each of these small operations is a compilation of its own
+    np_dtype = np.dtype(dtype)
+    targets_h = np.asarray(targets)
+    w_h = np.asarray(w)
+    cv_h = None if cv is None else np.asarray(cv)
+    q0_h = np.asarray(q0)
     if warm_start:
         mode0 = _MODES["tree" if init == "multi" else init]
         if init == "multi":
             # several starts of the first frame, solved in turn; the best one is kept
             keep = _root_q(skel) | np.asarray(_as_mask(skel, locked, "locked")[_v_of_q(skel)])
-            starts = _cold_starts(np.asarray(q0[0]), np.asarray(lo), np.asarray(hi), keep)
-            starts = jnp.asarray(starts, dtype)
+            starts = _cold_starts(q0_h[0], np.asarray(lo), np.asarray(hi), keep).astype(np_dtype)
             if expand is not None:
-                starts = jax.vmap(expand)(starts)
-            cand_q = jnp.concatenate([q0[:1], starts, starts])
+                starts = np.asarray(jax.vmap(expand)(jnp.asarray(starts)))
+            cand_q = np.concatenate([q0_h[:1], starts, starts])
             cand_mode = np.r_[0, np.full(len(starts), 1), np.full(len(starts), 2)]
         else:
-            cand_q = q0[:1]
+            cand_q = q0_h[:1]
             cand_mode = np.array([mode0])
         ncand = cand_q.shape[0]
         rows = np.r_[np.zeros(ncand, int), np.arange(1, nframe)]
         first = np.arange(rows.size) < ncand
         frames = _Frame(
-            targets[rows],
-            w[rows],
-            None if cv is None else cv[rows],
-            jnp.concatenate([cand_q, q0[1:]]),
-            jnp.asarray(np.where(first, first_iter, int(max_iter))),
-            jnp.asarray(np.r_[cand_mode, np.zeros(nframe - 1, int)]),
-            jnp.asarray(first),
-            jnp.asarray(first),
+            targets_h[rows],
+            w_h[rows],
+            None if cv_h is None else cv_h[rows],
+            np.concatenate([cand_q, q0_h[1:]]),
+            np.where(first, first_iter, int(max_iter)),
+            np.r_[cand_mode, np.zeros(nframe - 1, int)],
+            first,
+            first.copy(),
         )
     else:
         ncand = 1
         mode = _MODES["root" if init == "multi" else init]
         frames = _Frame(
-            targets,
-            w,
-            cv,
-            q0,
-            jnp.full(nframe, first_iter),
-            jnp.full(nframe, mode),
-            jnp.ones(nframe, bool),
-            jnp.zeros(nframe, bool),
+            targets_h,
+            w_h,
+            cv_h,
+            q0_h,
+            np.full(nframe, first_iter),
+            np.full(nframe, mode),
+            np.ones(nframe, bool),
+            np.zeros(nframe, bool),
         )
     nrow = frames.targets.shape[0]
-    tol = jnp.asarray(tol, dtype)
-    carry = (q0[0], jnp.zeros((nfree, nfree), dtype), jnp.asarray(jnp.inf, dtype))
+    tol = np.asarray(tol, np_dtype)
+    carry = (q0_h[0], np.zeros((nfree, nfree), np_dtype), np.asarray(np.inf, np_dtype))
     block = nrow if chunk_size is None else int(chunk_size)
     if block < 1:
         raise ValueError(f"`chunk_size` must be >= 1, got {chunk_size}")
@@ -916,27 +926,22 @@ def inverse_kinematics(
             fr = eqx.tree_at(
                 lambda f: (f.budget, f.fresh, f.candidate),
                 fr,
-                (
-                    jnp.where(jnp.asarray(pad), 0, fr.budget),
-                    fr.fresh & ~jnp.asarray(pad),
-                    fr.candidate & ~jnp.asarray(pad),
-                ),
+                (np.where(pad, 0, fr.budget), fr.fresh & ~pad, fr.candidate & ~pad),
             )
         out, carry = _run(skel, st, fr, cw, lo, hi, table, tol, bool(warm_start), carry, expand)
         n_real = int((~pad).sum())
-        parts.append(jax.tree_util.tree_map(lambda x, n=n_real: x[:n], out))
+        parts.append(jax.tree_util.tree_map(lambda x, n=n_real: np.asarray(x)[:n], out))
         if progress is not None:
             progress(max(0, min(a + block, nrow) - ncand + 1), nframe)
     res = (
         parts[0]
         if len(parts) == 1
-        else jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
+        else jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
     )
     if ncand > 1:
         best = int(np.argmin(np.where(np.isfinite(res.cost[:ncand]), res.cost[:ncand], np.inf)))
-        res = jax.tree_util.tree_map(
-            lambda x: jnp.concatenate([x[best : best + 1], x[ncand:]]), res
-        )
+        res = jax.tree_util.tree_map(lambda x: np.concatenate([x[best : best + 1], x[ncand:]]), res)
+    res = jax.device_put(res)
     if throw:
         conv = np.asarray(res.converged)
         if not conv.all():
