@@ -4,7 +4,8 @@ Prints one markdown table row per (model, dtype, batch, engine): compile time, m
 call, time per frame, frames per second, and the ratio of its time to MuJoCo C's and to MJX's
 measured in the same run (below 1: faster). Engines: ``jaxbio`` (level-vectorised recursions,
 ``method="levels"``), ``jaxbio-unrolled`` (``method="unrolled"``), with ``--grad`` also
-``jax.grad`` of sum(tau) with respect to q for both. Each dtype runs in its own subprocess (float64 needs jax_enable_x64; MJX in float32
+``jax.grad`` of sum(tau) with respect to q (``--grad-unrolled``: also through the unrolled
+engine). Each dtype runs in its own subprocess (float64 needs jax_enable_x64; MJX in float32
 must not have it).
 
     python benchmarks/inverse_dynamics.py                       # CPU defaults
@@ -106,7 +107,10 @@ def worker(args):
                 engines.append(("jaxbio-unrolled-O0", f_unrolled))
             if args.grad:
                 engines.append(("jaxbio-grad", grads["levels"]))
-                engines.append(("jaxbio-unrolled-grad", grads["unrolled"]))
+                if args.fast_compile:
+                    engines.append(("jaxbio-grad-O0", grads["levels"]))
+                if args.grad_unrolled:
+                    engines.append(("jaxbio-unrolled-grad", grads["unrolled"]))
             if (
                 mjx_f is not None
                 and n <= args.mjx_max_batch
@@ -180,7 +184,12 @@ def main():
     ap.add_argument(
         "--grad",
         action="store_true",
-        help="also time jax.grad of sum(tau) with respect to q (both jaxbio engines)",
+        help="also time jax.grad of sum(tau) with respect to q (level engine)",
+    )
+    ap.add_argument(
+        "--grad-unrolled",
+        action="store_true",
+        help="with --grad, also through the unrolled engine (its compilation takes very long)",
     )
     ap.add_argument("--mjx-max-batch", type=int, default=10**7)
     ap.add_argument(
@@ -220,6 +229,7 @@ def main():
         ]
         cmd += ["--skip-mjx"] * args.skip_mjx + ["--skip-c"] * args.skip_c
         cmd += ["--fast-compile"] * args.fast_compile + ["--grad"] * args.grad
+        cmd += ["--grad-unrolled"] * args.grad_unrolled
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             print(out.stdout[-3000:], out.stderr[-3000:], file=sys.stderr)

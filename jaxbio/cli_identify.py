@@ -81,7 +81,8 @@ SCHEMA = Table(
                 "excitation": _opt(
                     float,
                     0.08,
-                    "amplitude of the random joint motion added to every trial [rad]",
+                    "amplitude of the random joint motion added to every trial [rad] (0.2 at 3 Hz "
+                    "already asks the floor for non-physiological loads)",
                     minimum=0.0,
                 ),
                 "excitation_hz": _opt(
