@@ -20,6 +20,7 @@ from .kinematics import (
     forward_kinematics,
     marker_jacobian,
     marker_positions,
+    marker_velocity_jacobian,
 )
 from .loads import ExternalLoads
 from .skeleton import Skeleton
@@ -45,6 +46,7 @@ __all__ = [
     "forceplates",
     "signals",
     "marker_jacobian",
+    "marker_velocity_jacobian",
     "marker_positions",
     "mass_matrix",
     "quasi_static",

@@ -44,7 +44,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import spatial as sp
-from .kinematics import forward_kinematics
+from .kinematics import forward_kinematics, marker_velocity_jacobian_and_positions
 from .skeleton import Skeleton
 
 # inputs may be numpy or jax arrays
@@ -292,6 +292,10 @@ def _solve(
     slot = np.full(st.nv, nfree)
     slot[free_v] = np.arange(nfree)
 
+    # with q and qd of the same layout (no ball or free joints) the coordinates' tangent is
+    # the speeds' one, and the geometric marker Jacobian applies
+    geometric = skel.nq == skel.nv
+
     def coords(q):
         return jnp.where(scalar, q[qsafe], 0.0)
 
@@ -302,11 +306,24 @@ def _solve(
         return retract(skel, q, jnp.concatenate([x, jnp.zeros(1, dtype)])[slot])
 
     def linearise(q):
-        def markers(x):
-            xm = _marker_world(skel, step_q(q, x), expand)
-            return xm, xm
+        x0 = jnp.zeros(nfree, dtype)
+        if geometric:
+            # geometric marker Jacobian (one forward pass) times the cheap derivative of the
+            # (expanded) coordinates with respect to the unknowns
+            def q_full(x):
+                y = step_q(q, x)
+                return y if expand is None else expand(y)
 
-        Jm, xm = jax.jacfwd(markers, has_aux=True)(jnp.zeros(nfree, dtype))
+            dq = jax.jacfwd(q_full)(x0)
+            Jv, xm = marker_velocity_jacobian_and_positions(skel, q_full(x0))
+            Jm = jnp.einsum("kav,vf->kaf", Jv, dq)
+        else:
+
+            def markers(x):
+                xm = _marker_world(skel, step_q(q, x), expand)
+                return xm, xm
+
+            Jm, xm = jax.jacfwd(markers, has_aux=True)(x0)
         r = ((xm - m) * scale[:, None]).reshape(-1)
         J = (Jm * scale[:, None, None]).reshape(-1, nfree)
         if cweight is not None:

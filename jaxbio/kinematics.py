@@ -108,6 +108,70 @@ def marker_jacobian(skel: Skeleton, q: Float[Array, " nq"]) -> Float[Array, "nma
     return jax.jacfwd(lambda qq: marker_positions(skel, qq))(q)
 
 
+def marker_velocity_jacobian(
+    skel: Skeleton, q: Float[Array, " nq"]
+) -> Float[Array, "nmarker 3 nv"]:
+    """Geometric Jacobian of the markers: maps ``qd`` to marker velocities, (nmarker, 3, nv).
+
+    Built from one forward pass: each speed's world motion subspace (angular part ``s``,
+    velocity ``l`` of the point ``X`` where the recursion evaluates it) moves marker ``k`` of a
+    descendant body at ``s x (p_k - X) + l``. For hinge, slide and custom joints (``nq == nv``)
+    this equals :func:`marker_jacobian`; for ball and free joints its columns are the
+    body-frame rotation (MuJoCo's ``qvel`` layout) that ``q`` integrates. Much cheaper than
+    differentiating the positions (one tangent per speed).
+    """
+    check_q(skel, q)
+    return marker_velocity_jacobian_and_positions(skel, q)[0]
+
+
+def marker_velocity_jacobian_and_positions(skel: Skeleton, q):
+    """Marker velocity Jacobian (nmarker, 3, nv) and marker positions (nmarker, 3), one pass.
+
+    See :func:`marker_velocity_jacobian`.
+    """
+    dtype = jnp.result_type(q, skel.body_pos)
+    nv, nm = skel.nv, len(skel.marker_names)
+    if nm == 0:
+        return jnp.zeros((0, 3, nv), dtype), jnp.zeros((0, 3), dtype)
+    pl, st = _tree.forward(skel, q, jnp.zeros(nv, dtype))
+    ang, lin, X, cols = [], [], [], []
+    v_sl = skel.v_slices
+    for lv_i, S_lv in enumerate(st.S):
+        for g, a, l in S_lv:
+            Xg = _tree._take(st.p[lv_i], g.pos)  # (k, 3): the point the subspace refers to
+            k, nvj = a.shape[0], a.shape[1]
+            ang.append(a.reshape(k * nvj, 3))
+            lin.append(l.reshape(k * nvj, 3))
+            X.append(jnp.repeat(Xg, nvj, axis=0))
+            for j in g.joints:
+                cols.extend(range(v_sl[j][0], v_sl[j][0] + v_sl[j][1]))
+    order = np.argsort(np.asarray(cols))
+    ang = _tree._take(jnp.concatenate(ang), order)
+    lin = _tree._take(jnp.concatenate(lin), order)
+    X = _tree._take(jnp.concatenate(X), order)
+    R = st.body_array(pl, "R", skel)
+    p = st.body_array(pl, "p", skel)
+    idx = np.asarray(skel.marker_body)
+    pm = p[idx] + _tree._v_matvec(R[idx], skel.marker_pos.astype(dtype))  # (nm, 3)
+    D = pm[:, None, :] - X[None, :, :]  # (nm, nv, 3)
+    J = _tree._v_cross(jnp.broadcast_to(ang[None], D.shape), D) + lin[None]
+    return jnp.swapaxes(J * jnp.asarray(_marker_dof_mask(skel), dtype)[..., None], 1, 2), pm
+
+
+def _marker_dof_mask(skel: Skeleton) -> np.ndarray:
+    """(nmarker, nv) 1 where the speed moves the marker (its joint is on the marker's path)."""
+    anc = np.zeros((skel.nbody, skel.nbody), bool)  # anc[b, c]: c is b or an ancestor of b
+    for b in range(skel.nbody):
+        c = b
+        while c >= 0:
+            anc[b, c] = True
+            c = skel.parent[c]
+    dof_body = np.zeros(skel.nv, int)
+    for jb, (a, n) in zip(skel.joint_body, skel.v_slices, strict=True):
+        dof_body[a : a + n] = jb
+    return anc[np.asarray(skel.marker_body)][:, dof_body].astype(float)
+
+
 def com_jacobian(skel: Skeleton, q: Float[Array, " nq"]) -> Float[Array, "3 nq"]:
     """Derivative of the whole-body centre of mass with respect to ``q``."""
     return jax.jacfwd(lambda qq: center_of_mass(skel, qq)[1])(q)

@@ -341,3 +341,31 @@ def test_no_markers_gives_an_empty_array():
     skel = jaxbio.load_mjcf(xml)
     mk = jaxbio.marker_positions(skel, skel.neutral_q())
     assert mk.shape == (0, 3) and mk.dtype == jnp.float64
+
+
+def test_marker_velocity_jacobian_matches_mujoco():
+    """The geometric marker Jacobian (qvel layout) against MuJoCo's mj_jac at the same points,
+    on a tree with free, ball, hinge and slide joints (tilted axes, anchors, refs)."""
+    from mujoco_reference import TREE_FLYER_XML
+
+    from jaxbio.identification.synthetic import auto_markers
+
+    m = mujoco.MjModel.from_xml_string(TREE_FLYER_XML)
+    d = mujoco.MjData(m)
+    skel = auto_markers(jaxbio.load_mjcf(m, warn=False), per_body=2)
+    assert len(skel.marker_names) >= 2 * (skel.nbody - 1)
+    rng = np.random.default_rng(5)
+    f = jax.jit(
+        lambda qq: (jaxbio.marker_velocity_jacobian(skel, qq), jaxbio.marker_positions(skel, qq))
+    )
+    for _ in range(3):
+        q, _, _ = random_state(m, rng)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        J, P = (np.asarray(x) for x in f(jnp.asarray(q)))
+        assert J.shape == (len(skel.marker_names), 3, m.nv)
+        for k, b in enumerate(skel.marker_body):
+            jacp = np.zeros((3, m.nv))
+            mujoco.mj_jac(m, d, jacp, None, P[k], m.body(skel.body_names[b]).id)
+            np.testing.assert_allclose(J[k], jacp, rtol=0, atol=1e-12)

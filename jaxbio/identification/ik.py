@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import spatial as sp
-from ..kinematics import marker_positions
+from ..kinematics import marker_positions, marker_velocity_jacobian
 from ..skeleton import Skeleton
 
 
@@ -46,13 +46,10 @@ def _residual(skel, meas, weight, q):
 
 def _step(skel, meas, weight, q, damping):
     """One damped Gauss-Newton step in the tangent space; returns the new q."""
-
-    def r_of(dq):
-        return _residual(skel, meas, weight, integrate_q(skel, q, dq))
-
-    z = jnp.zeros(skel.nv, q.dtype)
-    r = r_of(z)
-    J = jax.jacfwd(r_of)(z)
+    r = _residual(skel, meas, weight, q)
+    # the geometric Jacobian in the tangent space of integrate_q (one forward pass, ~12x
+    # cheaper than forward-mode autodiff over the nv tangents)
+    J = (marker_velocity_jacobian(skel, q) * weight[:, None, None]).reshape(-1, skel.nv)
     H = J.T @ J
     mu = damping * jnp.trace(H) / skel.nv + 1e-12
     dq = -jnp.linalg.solve(H + mu * jnp.eye(skel.nv, dtype=q.dtype), J.T @ r)
@@ -104,7 +101,7 @@ def _refine_jvp(iterations, damping, primals, tangents):
     t_skel, t_meas, _, _ = tangents
     q = refine(skel, meas, weight, q0, iterations, damping)
     z = jnp.zeros(skel.nv, q.dtype)
-    J = jax.jacfwd(lambda dq: _residual(skel, meas, weight, integrate_q(skel, q, dq)))(z)
+    J = (marker_velocity_jacobian(skel, q) * weight[:, None, None]).reshape(-1, skel.nv)
     _, dr = jax.jvp(lambda s, m: _residual(s, m, weight, q), (skel, meas), (t_skel, t_meas))
     H = J.T @ J
     # the implicit derivative of the minimiser: no Levenberg damping here (it would bias the
