@@ -312,10 +312,11 @@ def _solve(
             # (expanded) coordinates with respect to the unknowns
             def q_full(x):
                 y = step_q(q, x)
-                return y if expand is None else expand(y)
+                y = y if expand is None else expand(y)
+                return y, y
 
-            dq = jax.jacfwd(q_full)(x0)
-            Jv, xm = marker_velocity_jacobian_and_positions(skel, q_full(x0))
+            dq, qf = jax.jacfwd(q_full, has_aux=True)(x0)
+            Jv, xm = marker_velocity_jacobian_and_positions(skel, qf)
             Jm = jnp.einsum("kav,vf->kaf", Jv, dq)
         else:
 
@@ -540,11 +541,7 @@ def _check_weights(weights, nframe, nmarker, dtype):
         wn = np.asarray(w)
         if np.isnan(wn).any() or (wn < 0).any():
             raise ValueError("`weights` must be finite and >= 0 (0 disables a marker)")
-    return (
-        np.broadcast_to(np.asarray(w), (nframe, nmarker))
-        if not isinstance(w, jax.core.Tracer)
-        else jnp.broadcast_to(w, (nframe, nmarker))
-    )
+    return jnp.broadcast_to(w, (nframe, nmarker))
 
 
 def _check_tasks(skel, tasks, nframe, dtype):
@@ -868,7 +865,7 @@ def inverse_kinematics(
             f"`q0` must have shape (nq,) = ({skel.nq},) or (nframe, nq) = ({nframe}, "
             f"{skel.nq}), got {q0.shape}"
         )
-    q0 = np.broadcast_to(np.asarray(q0), (nframe, skel.nq))
+    q0 = np.broadcast_to(q0, (nframe, skel.nq))
     lo, hi = _check_bounds(skel, lower, upper, dtype)
     st = _structure(skel, _as_mask(skel, locked, "locked"))
     if int(max_iter) < 1:
@@ -886,7 +883,7 @@ def inverse_kinematics(
     targets_h = np.asarray(targets)
     w_h = np.asarray(w)
     cv_h = None if cv is None else np.asarray(cv)
-    q0_h = np.asarray(q0)
+    q0_h = q0
     if warm_start:
         mode0 = _MODES["tree" if init == "multi" else init]
         if init == "multi":

@@ -44,12 +44,19 @@ def _residual(skel, meas, weight, q):
     return ((marker_positions(skel, q) - meas) * weight[:, None]).ravel()
 
 
+def _jacobian(skel, weight, q):
+    """Jacobian of :func:`_residual` in the tangent space of :func:`integrate_q`.
+
+    The geometric marker Jacobian: one forward pass, ~12x cheaper than forward-mode autodiff
+    over the nv tangents.
+    """
+    return (marker_velocity_jacobian(skel, q) * weight[:, None, None]).reshape(-1, skel.nv)
+
+
 def _step(skel, meas, weight, q, damping):
     """One damped Gauss-Newton step in the tangent space; returns the new q."""
     r = _residual(skel, meas, weight, q)
-    # the geometric Jacobian in the tangent space of integrate_q (one forward pass, ~12x
-    # cheaper than forward-mode autodiff over the nv tangents)
-    J = (marker_velocity_jacobian(skel, q) * weight[:, None, None]).reshape(-1, skel.nv)
+    J = _jacobian(skel, weight, q)
     H = J.T @ J
     mu = damping * jnp.trace(H) / skel.nv + 1e-12
     dq = -jnp.linalg.solve(H + mu * jnp.eye(skel.nv, dtype=q.dtype), J.T @ r)
@@ -101,7 +108,7 @@ def _refine_jvp(iterations, damping, primals, tangents):
     t_skel, t_meas, _, _ = tangents
     q = refine(skel, meas, weight, q0, iterations, damping)
     z = jnp.zeros(skel.nv, q.dtype)
-    J = (marker_velocity_jacobian(skel, q) * weight[:, None, None]).reshape(-1, skel.nv)
+    J = _jacobian(skel, weight, q)
     _, dr = jax.jvp(lambda s, m: _residual(s, m, weight, q), (skel, meas), (t_skel, t_meas))
     H = J.T @ J
     # the implicit derivative of the minimiser: no Levenberg damping here (it would bias the
