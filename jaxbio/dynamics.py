@@ -58,6 +58,7 @@ def _check_loads(skel: Skeleton, loads: ExternalLoads | None):
             raise ValueError(f"`loads` acts on body index {b}, not in [0, {skel.nbody})")
 
 
+@eqx.filter_jit
 def _rnea(skel: Skeleton, q, qd, qdd, loads, gravity=True):
     """Recursive Newton-Euler algorithm (Featherstone 2008, Table 5.1).
 
@@ -71,8 +72,8 @@ def _rnea(skel: Skeleton, q, qd, qdd, loads, gravity=True):
     tau = _tree.project_tau(skel, pl, st, F, N, dtype)
     return (
         tau,
-        _tree.gather_bodies(pl, F),
-        _tree.gather_bodies(pl, N),
+        _tree.soa_rows(F, pl.body_slot),
+        _tree.soa_rows(N, pl.body_slot),
         st.body_array(pl, "p", skel),
     )
 
@@ -165,23 +166,25 @@ def mass_matrix(skel: Skeleton, q: Float[Array, " nq"]) -> Float[Array, "nv nv"]
     check_q(skel, q)
     nv = skel.nv
     dtype = jnp.result_type(q, skel.mass)
-    z = jnp.zeros(nv, dtype)
-    pl, st = _tree.forward(skel, q, z)
+    pl, st = _tree.forward(skel, q, subspace=True)
     eye = jnp.eye(3, dtype=dtype)
-    nl = len(pl.levels)
     # per node composite inertia (m, h, J) and position, as Python lists over nodes
     nnode = len(pl.node_parent)
-    mc, hc, Jc, pos = [None] * nnode, [None] * nnode, [None] * nnode, [None] * nnode
-    for lv_i in range(nl):
-        lv = pl.levels[lv_i]
-        m, c, J, _ = _tree.node_mass_arrays(skel, pl, lv_i)
-        R = st.R[lv_i]
-        r = _tree._v_matvec(R, c)
-        J_w = _tree._v_matmul(_tree._v_matmul(R, J), jnp.swapaxes(R, 1, 2))
-        rr = (r * r).sum(-1)
-        J_o = J_w + m[:, None, None] * (rr[:, None, None] * eye - r[:, :, None] * r[:, None, :])
-        for k, nd in enumerate(lv.nodes):
-            mc[nd], hc[nd], Jc[nd], pos[nd] = m[k], m[k] * r[k], J_o[k], st.p[lv_i][k]
+    m_s, c_s, J_s = _tree.slot_mass_arrays(skel, pl)
+    m = _tree.slot_rows(pl, m_s, pl.node_slot).astype(dtype)
+    c = _tree.slot_rows(pl, c_s, pl.node_slot).astype(dtype)
+    J = _tree.slot_rows(pl, J_s, pl.node_slot).astype(dtype)
+    R = st.rows("R", pl.node_slot)
+    p = st.rows("p", pl.node_slot)
+    r = _tree._v_matvec(R, c)
+    J_w = _tree._v_matmul(_tree._v_matmul(R, J), jnp.swapaxes(R, 1, 2))
+    rr = (r * r).sum(-1)
+    J_o = J_w + m[:, None, None] * (rr[:, None, None] * eye - r[:, :, None] * r[:, None, :])
+    mh = m[:, None] * r
+    mc = [m[k] for k in range(nnode)]
+    hc = [mh[k] for k in range(nnode)]
+    Jc = [J_o[k] for k in range(nnode)]
+    pos = [p[k] for k in range(nnode)]
     for nd in reversed(range(nnode)):
         par = pl.node_parent[nd]
         if par >= 0:
@@ -200,18 +203,11 @@ def mass_matrix(skel: Skeleton, q: Float[Array, " nq"]) -> Float[Array, "nv nv"]
             hc[par] = hc[par] + hi + mi * d
             Jc[par] = Jc[par] + J_shift
     # dof rows: node of each dof and its subspace at the node origin
-    v_sl = skel.v_slices
-    dof_node = [None] * nv
-    dof_ang = [None] * nv
-    dof_lin = [None] * nv
-    for lv_i, S_lv in enumerate(st.S):
-        lv = pl.levels[lv_i]
-        for g, ang, lin in S_lv:
-            for k, j in enumerate(g.joints):
-                nd = lv.nodes[g.pos[k]]
-                for e in range(v_sl[j][1]):
-                    a = v_sl[j][0] + e
-                    dof_node[a], dof_ang[a], dof_lin[a] = nd, ang[k, e], lin[k, e]
+    slot_node = {int(s): k for k, s in enumerate(pl.node_slot)}
+    dof_node = [slot_node[int(s)] for s in pl.dof_slot]
+    ang_d, lin_d = st.dof_array(pl, "ang"), st.dof_array(pl, "lin")
+    dof_ang = [ang_d[a] for a in range(nv)]
+    dof_lin = [lin_d[a] for a in range(nv)]
     node_dofs = [[] for _ in range(nnode)]
     for a, nd in enumerate(dof_node):
         node_dofs[nd].append(a)

@@ -133,22 +133,10 @@ def marker_velocity_jacobian_and_positions(skel: Skeleton, q):
     nv, nm = skel.nv, len(skel.marker_names)
     if nm == 0:
         return jnp.zeros((0, 3, nv), dtype), jnp.zeros((0, 3), dtype)
-    pl, st = _tree.forward(skel, q, jnp.zeros(nv, dtype))
-    ang, lin, X, cols = [], [], [], []
-    v_sl = skel.v_slices
-    for lv_i, S_lv in enumerate(st.S):
-        for g, a, l in S_lv:
-            Xg = _tree._take(st.p[lv_i], g.pos)  # (k, 3): the point the subspace refers to
-            k, nvj = a.shape[0], a.shape[1]
-            ang.append(a.reshape(k * nvj, 3))
-            lin.append(l.reshape(k * nvj, 3))
-            X.append(jnp.repeat(Xg, nvj, axis=0))
-            for j in g.joints:
-                cols.extend(range(v_sl[j][0], v_sl[j][0] + v_sl[j][1]))
-    order = np.argsort(np.asarray(cols))
-    ang = _tree._take(jnp.concatenate(ang), order)
-    lin = _tree._take(jnp.concatenate(lin), order)
-    X = _tree._take(jnp.concatenate(X), order)
+    pl, st = _tree.forward(skel, q, subspace=True)
+    ang = st.dof_array(pl, "ang")  # (nv, 3) world motion subspace of every speed
+    lin = st.dof_array(pl, "lin")
+    X = st.rows("p", pl.dof_slot)  # the point each subspace refers to
     R = st.body_array(pl, "R", skel)
     p = st.body_array(pl, "p", skel)
     idx = np.asarray(skel.marker_body)

@@ -600,3 +600,51 @@ def test_gradients_with_respect_to_parameters(grad_case):
 
     p = dict(zip(names, where(skel), strict=True))
     check_grads(f, (p,))
+
+
+def _chain_xml(n):
+    bodies = ""
+    for k in range(n):
+        bodies += (
+            f'<body name="b{k}" pos="0 0 -0.3"><joint name="j{k}" type="hinge" axis="0 1 0"/>'
+            '<inertial pos="0 0 -0.15" mass="1" diaginertia="0.01 0.01 0.002"/>'
+        )
+    bodies += "</body>" * n
+    return f'<mujoco><worldbody><body name="root" pos="0 0 2">{bodies}</body></worldbody></mujoco>'
+
+
+def _count_eqns(jaxpr):
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += 1
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            n += _count_eqns(sub)
+    return n
+
+
+def test_level_engine_program_does_not_grow_with_depth():
+    """The level recursions are loops over the depth: a chain of 24 bodies traces to the same
+    program as a chain of 6 (fast compilation of deep models and of their gradients)."""
+    sizes = []
+    for n in (6, 24):
+        skel = jaxbio.load_mjcf(_chain_xml(n))
+        q = jnp.zeros(skel.nv)
+
+        def f(q, skel=skel):
+            return jaxbio.inverse_dynamics(skel, q, q, q, method="levels").tau.sum()
+
+        sizes.append(
+            (
+                _count_eqns(jax.make_jaxpr(f)(q).jaxpr),
+                _count_eqns(jax.make_jaxpr(jax.grad(f))(q).jaxpr),
+            )
+        )
+    assert sizes[0] == sizes[1], sizes
+    # and the deep chain is right: tilted by th at its first joint, joint j holds the bodies
+    # below it, |tau_j| = m g sin(th) sum_{k >= j} (0.3 (k - j) + 0.15)
+    n, th = 24, 0.4
+    skel = jaxbio.load_mjcf(_chain_xml(n))
+    q = jnp.zeros(skel.nv).at[0].set(th)
+    tau = np.asarray(jaxbio.quasi_static(skel, q).tau)
+    arm = np.array([sum(0.3 * (k - j) + 0.15 for k in range(j, n)) for j in range(n)])
+    np.testing.assert_allclose(np.abs(tau), 9.81 * np.sin(th) * arm, rtol=1e-12)

@@ -76,16 +76,15 @@ def _gcv_eval(osim, spline_set, j, times):
 
 def _gcv_from_arrays(osim, t, x, degree):
     table = osim.TimeSeriesTable()
-    labels = osim.StdVectorString()
-    for j in range(x.shape[1]):
-        labels.append(f"c{j}")
-    table.setColumnLabels(labels)
+    # a plain tuple: SWIG converts it; `osim.StdVectorString` is one of several duplicated
+    # classes (simbody, moco...) that the table sometimes rejects depending on import order
+    table.setColumnLabels(tuple(f"c{j}" for j in range(x.shape[1])))
     for i in range(t.shape[0]):
         row = osim.RowVector(x.shape[1], 0.0)
         for j in range(x.shape[1]):
             row[j] = float(x[i, j])
         table.appendRow(float(t[i]), row)
-    return osim.GCVSplineSet(table, osim.StdVectorString(), degree, 0.0)
+    return osim.GCVSplineSet(table, (), degree, 0.0)
 
 
 def _rel(a, b):
