@@ -57,17 +57,15 @@ class Plan:
     nlevel: int
     width: int
     nv_max: int  # speeds of the widest joint (rows of each slot's motion subspace)
-    level_size: tuple[int, ...]  # nodes per level
     parent_slot: np.ndarray  # (L, W) position of each slot's parent in the level before
-    level_nv: tuple[int, ...]  # speeds of the widest joint of each level
+    sub_rows: tuple[int, int]  # subspace rows of the first level and of the others
     offset_body: np.ndarray  # (L*W,) body whose fixed offset the slot applies (nbody: none)
     mass_body: np.ndarray  # (L*W,) body whose inertia the slot carries (nbody: none)
     groups: tuple[KindGroup, ...]
     group_rows: np.ndarray  # (L*W,) row of each slot in the stacked group results (last: none)
     slot_v_idx: np.ndarray  # (L*W*nv_max,) index into [qd, 0] of each slot speed
-    dof_flat: np.ndarray  # (nv,) index of each speed in the (L*W*nv_max,) slot speeds
     dof_slot: np.ndarray  # (nv,) slot of each speed's node
-    dof_row: np.ndarray  # (nv,) row of each speed in its joint's motion subspace
+    dof_sub: np.ndarray  # (nv,) index of each speed in the flattened subspace parts
     node_slot: np.ndarray  # (nnode,) slot of each node
     node_parent: np.ndarray  # (nnode,) parent node (-1: world)
     body_slot: np.ndarray  # (nbody,) slot of each body's mass-carrying node
@@ -140,41 +138,42 @@ def plan(skel) -> Plan:
     group_rows = np.where(rows < 0, row, rows)  # `row`: the identity row appended last
     nv_max = max((jt.nv for jt in skel.joints), default=1)
     slot_v_idx = np.full((nslot, nv_max), skel.nv)
-    dof_flat = np.zeros(skel.nv, dtype=int)
+    level_nv = [
+        max(
+            [
+                skel.joints[node_joint[i]].nv
+                for i in range(n)
+                if depth[i] == d and node_joint[i] >= 0
+            ]
+            or [0]
+        )
+        for d in range(L)
+    ]
+    # the first level (the floating base) and the others keep subspaces of their own widths
+    nv0, nv1 = (level_nv or [0])[0], max(level_nv[1:], default=0)
     dof_slot = np.zeros(skel.nv, dtype=int)
-    dof_row = np.zeros(skel.nv, dtype=int)
+    dof_sub = np.zeros(skel.nv, dtype=int)
     for j in range(len(skel.joints)):
         s = node_slot[joint_node[j]]
         for e in range(v_sl[j][1]):
-            slot_v_idx[s, e] = v_sl[j][0] + e
-            dof_flat[v_sl[j][0] + e] = s * nv_max + e
-            dof_slot[v_sl[j][0] + e] = s
-            dof_row[v_sl[j][0] + e] = e
+            a = v_sl[j][0] + e
+            slot_v_idx[s, e] = a
+            dof_slot[a] = s
+            lv, pos = divmod(int(s), W)
+            dof_sub[a] = pos * nv0 + e if lv == 0 else W * nv0 + (s - W) * nv1 + e
     out = Plan(
         nlevel=L,
         width=W,
         nv_max=nv_max,
-        level_size=level_size,
         parent_slot=parent_slot,
-        level_nv=tuple(
-            max(
-                [
-                    skel.joints[node_joint[i]].nv
-                    for i in range(n)
-                    if depth[i] == d and node_joint[i] >= 0
-                ]
-                or [0]
-            )
-            for d in range(L)
-        ),
+        sub_rows=(nv0, nv1),
         offset_body=offset_body,
         mass_body=mass_body,
         groups=tuple(groups),
         group_rows=group_rows,
         slot_v_idx=slot_v_idx.reshape(-1),
-        dof_flat=dof_flat,
         dof_slot=dof_slot,
-        dof_row=dof_row,
+        dof_sub=dof_sub,
         node_slot=node_slot,
         node_parent=np.array(node_parent, dtype=int),
         body_slot=node_slot[body_last],
@@ -229,20 +228,12 @@ def _v_matvec(R, v):
     return _usum(R * v[..., None, :], -1)
 
 
-def _v_matTvec(R, v):
-    return _usum(R * v[..., :, None], -2)
-
-
 def _v_matmul(A, B):
     return _usum(A[..., :, :, None] * B[..., None, :, :], -2)
 
 
 def _v_cross(a, b):
     return _roll1(a) * _roll2(b) - _roll2(a) * _roll1(b)
-
-
-def _v_dot(a, b):
-    return _usum(a * b, -1)
 
 
 class TreeState:
@@ -266,7 +257,7 @@ class TreeState:
         out = jnp.stack(comps, -1)
         return out.reshape(out.shape[:-1] + (3, 3)) if name == "R" else out
 
-    def body_array(self, pl: "Plan", name: str, skel=None):
+    def body_array(self, pl: "Plan", name: str):
         """A per-node quantity at each body's mass-carrying node: (nbody, ...)."""
         return self.rows(name, pl.body_slot)
 
@@ -280,23 +271,7 @@ class TreeState:
                 # (levels, W, nrow) per component, flattened slot-major
                 flat.append(jnp.stack([jnp.stack([r[c] for r in rows], -1) for c in range(3)], -1))
         parts = [f.reshape(-1, 3) for f in flat]
-        return _take(jnp.concatenate(parts), _dof_index(pl, self.subspace))
-
-
-def _dof_index(pl: "Plan", subspace) -> np.ndarray:
-    """Index of each speed in the concatenated, flattened subspace parts."""
-    W = pl.width
-    out = np.zeros(len(pl.dof_slot), dtype=int)
-    base, starts = 0, []
-    for levels, ang, _ in subspace:
-        starts.append((levels, base, len(ang)))
-        base += (levels[1] - levels[0]) * W * len(ang)
-    for a, (s, e) in enumerate(zip(pl.dof_slot, pl.dof_row, strict=True)):
-        lv, pos = divmod(int(s), W)
-        for (lo, hi), b0, nr in starts:
-            if lo <= lv < hi:
-                out[a] = b0 + ((lv - lo) * W + pos) * nr + int(e)
-    return out
+        return _take(jnp.concatenate(parts), pl.dof_sub)
 
 
 def slot_rows(pl: "Plan", x, idx):
@@ -519,8 +494,7 @@ def _forward_arrays(skel, q, qd, qdd, subspace):
             xs[name] = [slots[:, :, e] for e in range(nvm)]
     if want_acc:
         xs["bias"] = _comps(bias_l, 6)
-    nv0 = pl.level_nv[0] if want_S else 0
-    nv1 = max(pl.level_nv[1:], default=0) if want_S else 0
+    nv0, nv1 = pl.sub_rows if want_S else (0, 0)
     return _outward(xs, W, L, nv0, nv1, want_S, want_vel, want_acc)
 
 
@@ -667,4 +641,4 @@ def project_tau(skel, pl: Plan, st: TreeState, F, N, dtype):
         Np = [c[lo:hi] for c in N]
         t = [sum(ang[e][k] * Np[k] + lin[e][k] * Fp[k] for k in range(3)) for e in range(len(ang))]
         parts.append(jnp.stack(t, -1).reshape(-1))
-    return _take(jnp.concatenate(parts), _dof_index(pl, st.subspace))
+    return _take(jnp.concatenate(parts), pl.dof_sub)

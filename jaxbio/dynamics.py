@@ -74,7 +74,7 @@ def _rnea(skel: Skeleton, q, qd, qdd, loads, gravity=True):
         tau,
         _tree.soa_rows(F, pl.body_slot),
         _tree.soa_rows(N, pl.body_slot),
-        st.body_array(pl, "p", skel),
+        st.body_array(pl, "p"),
     )
 
 

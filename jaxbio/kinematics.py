@@ -65,14 +65,14 @@ def forward_kinematics(
             raise ValueError("`qdd` given without `qd`; pass qd (zeros for rest) as well")
         check_q(skel, qdd, "qdd", skel.nv)
     pl, st = _tree.forward(skel, q, qd, qdd)
-    out = dict(rotation=st.body_array(pl, "R", skel), position=st.body_array(pl, "p", skel))
+    out = dict(rotation=st.body_array(pl, "R"), position=st.body_array(pl, "p"))
     if qd is not None:
-        out["angular_velocity"] = w = st.body_array(pl, "w", skel)
-        out["linear_velocity"] = v = st.body_array(pl, "v", skel)
+        out["angular_velocity"] = w = st.body_array(pl, "w")
+        out["linear_velocity"] = v = st.body_array(pl, "v")
     if qdd is not None:
-        out["angular_acceleration"] = st.body_array(pl, "alpha", skel)
+        out["angular_acceleration"] = st.body_array(pl, "alpha")
         # classical acceleration of the origin = spatial linear part + w x v
-        out["linear_acceleration"] = st.body_array(pl, "a", skel) + jnp.cross(w, v)
+        out["linear_acceleration"] = st.body_array(pl, "a") + jnp.cross(w, v)
     return Kinematics(**out)
 
 
@@ -137,8 +137,8 @@ def marker_velocity_jacobian_and_positions(skel: Skeleton, q):
     ang = st.dof_array(pl, "ang")  # (nv, 3) world motion subspace of every speed
     lin = st.dof_array(pl, "lin")
     X = st.rows("p", pl.dof_slot)  # the point each subspace refers to
-    R = st.body_array(pl, "R", skel)
-    p = st.body_array(pl, "p", skel)
+    R = st.body_array(pl, "R")
+    p = st.body_array(pl, "p")
     idx = np.asarray(skel.marker_body)
     pm = p[idx] + _tree._v_matvec(R[idx], skel.marker_pos.astype(dtype))  # (nm, 3)
     D = pm[:, None, :] - X[None, :, :]  # (nm, nv, 3)
