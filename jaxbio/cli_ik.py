@@ -72,6 +72,10 @@ class IKToolResult:
         markers_in_use: names of the tracked markers.
         files: paths written.
         solve_seconds: wall time of the solve (compilation included).
+        coordinate_sd: standard deviation of every coordinate for independent marker noise
+            of ``marker_noise`` per axis, first order at the solution, in ``q`` order,
+            radians and metres, (nframe, nq); 0 for locked and coupled coordinates (see
+            :func:`jaxbio.inverse_kinematics.coordinate_uncertainty`).
     """
 
     time: np.ndarray
@@ -84,6 +88,7 @@ class IKToolResult:
     markers_in_use: tuple[str, ...]
     files: list[Path] = field(default_factory=list)
     solve_seconds: float = 0.0
+    coordinate_sd: np.ndarray | None = None
 
 
 def _need_file(path, what: str) -> Path:
@@ -230,6 +235,7 @@ def run_ik_setup(
     max_iter: int = 30,
     chunk_size: int = 256,
     progress=None,
+    marker_noise: float = 1e-3,
 ) -> IKToolResult:
     """Run an OpenSim ``InverseKinematicsTool`` setup file with jaxbio's solver.
 
@@ -244,6 +250,9 @@ def run_ik_setup(
         max_iter: iteration budget per frame (the first frame gets four times as many).
         chunk_size: frames per compiled block (progress is reported after each).
         progress: callable taking a message string (default: silent).
+        marker_noise: marker noise [m] per axis behind ``coordinate_sd`` (default 1 mm). With
+            ``report_errors`` the setup also writes ``<name>_ik_coordinate_sd.sto``: how far
+            that much noise moves each coordinate (degrees or metres, per frame).
 
     Returns:
         :class:`IKToolResult`.
@@ -322,6 +331,7 @@ def run_ik_setup(
         max_iter=max_iter,
         chunk_size=chunk_size,
         progress=block_done,
+        marker_noise=marker_noise,
     )
     q = np.asarray(res.q)
     elapsed = time.perf_counter() - t0
@@ -338,6 +348,20 @@ def run_ik_setup(
     say(f"IK done in {elapsed:.1f} s ({len(rows) / elapsed:.0f} frames/s); converged "
         f"{nconv}/{len(rows)}; marker RMS mean {rms.mean() * 1e3:.2f} mm, max "
         f"{rms.max() * 1e3:.2f} mm")  # fmt: skip
+    # the coordinates' spread for that marker noise, in q order (OpenSim coordinates are scalar)
+    from .inverse_kinematics import _dof_layout
+
+    qv = np.asarray(_dof_layout(skel))
+    sd = np.zeros_like(q)
+    sd[:, qv[qv >= 0]] = np.asarray(res.coordinate_sd)[:, qv >= 0]
+    rot = np.array([c.motion_type == "rotational" for c in info.coordinates])
+    shown = np.where(rot, np.degrees(sd), sd * 1e3)
+    med = np.median(shown, axis=0)
+    weak = [i for i in np.argsort(-med) if med[i] > 0][:3]
+    say(f"least determined by the markers ({marker_noise * 1e3:g} mm noise moves them, median "
+        "over frames): " + ", ".join(
+            f"{info.coordinate_names[i]} {med[i]:.2g} {'deg' if rot[i] else 'mm'}" for i in weak
+        ))  # fmt: skip
     result = IKToolResult(
         time=prob["time"],
         coordinate_names=info.coordinate_names,
@@ -348,6 +372,7 @@ def run_ik_setup(
         marker_error_max=mx,
         markers_in_use=tuple(n for n, u in zip(skel.marker_names, in_use, strict=True) if u),
         solve_seconds=elapsed,
+        coordinate_sd=sd,
     )
     order = list(info.osim_order)
     labels = tuple(info.coordinate_names[i] for i in order)
@@ -373,6 +398,21 @@ def run_ik_setup(
         )
         result.files.append(err_file)
         say(f"wrote {err_file}")
+        sd_table = coordinates_to_degrees(
+            Table(labels=labels, data=sd[:, order], time=prob["time"]),
+            {c.name: c.motion_type for c in info.coordinates},
+        )
+        sd_file = res_dir / f"{st.name or 'ik'}_ik_coordinate_sd.sto"
+        write_sto(
+            sd_file,
+            sd_table.time,
+            sd_table.labels,
+            sd_table.data,
+            name=f"Coordinate standard deviation for {marker_noise * 1e3:g} mm marker noise",
+            in_degrees=True,
+        )
+        result.files.append(sd_file)
+        say(f"wrote {sd_file}")
     if st.report_marker_locations:
         say("report_marker_locations is not written by jaxbio (model markers: use "
             "jaxbio.kinematics.marker_positions)")  # fmt: skip
@@ -725,6 +765,7 @@ def _ik_handler(args) -> int:
             tol=args.tol,
             max_iter=args.max_iter,
             progress=say,
+            marker_noise=args.marker_noise * 1e-3,
         )
     except (FileNotFoundError, ValueError, NotImplementedError) as e:
         return _fail("ik", str(e), 2 if isinstance(e, FileNotFoundError | ValueError) else 1)
@@ -795,6 +836,12 @@ def add_parser(subparsers) -> None:
         "--tol", type=float, default=1e-6, help="step tolerance [rad or m] (default 1e-6)"
     )
     p.add_argument("--max-iter", type=int, default=30, help="iterations per frame (default 30)")
+    p.add_argument(
+        "--marker-noise",
+        type=float,
+        default=1.0,
+        help="marker noise [mm] for the coordinates' standard deviations (default 1)",
+    )
     p.add_argument(
         "--no-cache", action="store_true", help="do not use the persistent compilation cache"
     )

@@ -54,6 +54,7 @@ __all__ = [
     "CoordinateTasks",
     "IKFrameResult",
     "IKResult",
+    "coordinate_uncertainty",
     "ik_frame",
     "inverse_kinematics",
     "marker_errors",
@@ -86,12 +87,16 @@ class IKFrameResult(eqx.Module):
             component is below ``tol``, the cost stopped changing at rounding level, or the
             residual is orthogonal to every free Jacobian column to 1e-8 (MINPACK's gradient
             test, with the bounds' active set).
+        sd: standard deviation [rad or m] of every coordinate for independent marker noise
+            of ``marker_noise`` per axis (nv,), the speeds' layout: see
+            :func:`coordinate_uncertainty` (0 for locked coordinates).
     """
 
     q: Float[Array, " nq"]
     cost: Float[Array, ""]
     iterations: Int[Array, ""]
     converged: Bool[Array, ""]
+    sd: Float[Array, " nv"]
 
 
 class IKResult(eqx.Module):
@@ -107,6 +112,10 @@ class IKResult(eqx.Module):
         cost: objective value per frame, (nframe,).
         converged: convergence flag per frame, (nframe,).
         iterations: iterations used per frame, (nframe,).
+        coordinate_sd: how well the markers determine each coordinate: its standard
+            deviation [rad or m] for independent marker noise of ``marker_noise`` per axis,
+            to first order at the solution (:func:`coordinate_uncertainty`), (nframe, nv) in
+            the speeds' layout; 0 for locked coordinates, ``inf`` where not determined.
     """
 
     q: Float[Array, "nframe nq"]
@@ -116,6 +125,7 @@ class IKResult(eqx.Module):
     cost: Float[Array, " nframe"]
     converged: Bool[Array, " nframe"]
     iterations: Int[Array, " nframe"]
+    coordinate_sd: Float[Array, "nframe nv"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,7 +346,13 @@ def _solve(
     if nfree == 0:
         r, xm = _residual(skel, fr.q_init, fr.targets, fr.weights, cvalue, cweight, expand)
         q_out = fr.q_init if expand is None else expand(fr.q_init)
-        res = IKFrameResult(q_out, 0.5 * jnp.sum(r * r), jnp.asarray(0), jnp.asarray(True))
+        res = IKFrameResult(
+            q_out,
+            0.5 * jnp.sum(r * r),
+            jnp.asarray(0),
+            jnp.asarray(True),
+            jnp.zeros(skel.nv, dtype),
+        )
         return res, xm, jnp.zeros((0, 0), dtype)
 
     eye = jnp.eye(nfree, dtype=dtype)
@@ -475,7 +491,32 @@ def _solve(
 
     s = jax.lax.while_loop(cond, body, s0)
     q_out = s["q"] if expand is None else expand(s["q"])
-    return IKFrameResult(q_out, s["cost"], s["it"], s["conv"]), s["x"], s["S"]
+    # the spread per metre of marker noise, from the last accepted linearisation
+    row_var = jnp.concatenate(
+        [jnp.repeat(scale * scale, 3), jnp.zeros(nres - 3 * fr.targets.shape[0], dtype)]
+    )
+    sd = jnp.zeros(skel.nv, dtype).at[free_v].set(_gauss_newton_sd(s["J"], row_var))
+    res = IKFrameResult(q_out, s["cost"], s["it"], s["conv"], sd)
+    return res, s["x"], s["S"]
+
+
+def _gauss_newton_sd(J, row_var):
+    """Standard deviations of least-squares unknowns for residual noise variances per row.
+
+    ``sqrt(diag(A^-1 J^T diag(row_var) J A^-1))`` with ``A = J^T J``; ``inf`` for unknowns
+    with weight in a direction that ``J`` does not see.
+    """
+    n = J.shape[1]
+    dtype = J.dtype
+    A = J.T @ J
+    B = (J * row_var[:, None]).T @ J
+    lam, V = jnp.linalg.eigh(A)
+    ok = lam > jnp.max(lam) * 1e3 * jnp.finfo(dtype).eps * n
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, lam, 1.0), 0.0)
+    Ainv = (V * inv) @ V.T
+    var = jnp.diagonal(Ainv @ B @ Ainv)
+    blind = jnp.sum(jnp.where(ok, 0.0, V * V), axis=1) > 1e-6
+    return jnp.where(blind, jnp.inf, jnp.sqrt(jnp.maximum(var, 0.0)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -611,6 +652,7 @@ def ik_frame(
     tol: float = 1e-8,
     init: str = "q0",
     expand=None,
+    marker_noise: float = 1e-3,
 ) -> IKFrameResult:
     """Solve the inverse kinematics of one frame from ``q_init`` (see the module docstring).
 
@@ -633,6 +675,7 @@ def ik_frame(
             (staged solves, see :func:`inverse_kinematics`).
         expand: optional map ``q -> q`` applied before the kinematics (see
             :func:`inverse_kinematics`).
+        marker_noise: marker noise [m] for ``IKFrameResult.sd`` (default 1 mm).
 
     Returns:
         :class:`IKFrameResult`.
@@ -661,7 +704,7 @@ def ik_frame(
     )
     tol = jnp.asarray(tol, dtype)
     res, _, _ = _solve(skel, st, fr, cw, lo, hi, table, tol, None, expand)
-    return res
+    return eqx.tree_at(lambda r: r.sd, res, res.sd * jnp.asarray(marker_noise, dtype))
 
 
 _MODES = {"q0": 0, "root": 1, "tree": 2}
@@ -767,7 +810,8 @@ def _run(skel, st, frames: _Frame, cw, lo, hi, table, tol, warm, carry, expand):
             frames
         )
     d, rms, mx = jax.vmap(_errors)(x, frames.targets, frames.weights)
-    return IKResult(out.q, rms, mx, d, out.cost, out.converged, out.iterations), carry
+    res = IKResult(out.q, rms, mx, d, out.cost, out.converged, out.iterations, out.sd)
+    return res, carry
 
 
 def inverse_kinematics(
@@ -789,6 +833,7 @@ def inverse_kinematics(
     chunk_size: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     throw: bool = False,
+    marker_noise: float = 1e-3,
 ) -> IKResult:
     """Solve marker-based inverse kinematics for every frame of a trajectory.
 
@@ -839,6 +884,8 @@ def inverse_kinematics(
             and ``progress`` is called after each block. Default: one block.
         progress: ``progress(frames_done, nframe)`` after each block.
         throw: raise ``RuntimeError`` if some frame did not converge.
+        marker_noise: marker noise [m] per axis for ``IKResult.coordinate_sd`` (default
+            1 mm), > 0.
 
     Returns:
         :class:`IKResult`.
@@ -875,6 +922,10 @@ def inverse_kinematics(
         raise ValueError(f"`first_iter` must be >= 1, got {first_iter}")
     if init not in ("multi", *_MODES):
         raise ValueError(f"`init` must be 'multi', 'tree', 'root' or 'q0', got {init!r}")
+    if not (np.isfinite(marker_noise) and marker_noise > 0):
+        raise ValueError(
+            f"`marker_noise` must be a positive distance in metres, got {marker_noise}"
+        )
     table = _stage_table(skel, st)
     nfree = len(st.free_v)
     # the frames are assembled, sliced into blocks and the results joined on the host (numpy):
@@ -955,6 +1006,9 @@ def inverse_kinematics(
     if ncand > 1:
         best = int(np.argmin(np.where(np.isfinite(res.cost[:ncand]), res.cost[:ncand], np.inf)))
         res = jax.tree_util.tree_map(lambda x: np.concatenate([x[best : best + 1], x[ncand:]]), res)
+    res = eqx.tree_at(
+        lambda r: r.coordinate_sd, res, res.coordinate_sd * np.asarray(marker_noise, np_dtype)
+    )
     res = jax.device_put(res)
     if throw:
         conv = np.asarray(res.converged)
@@ -966,6 +1020,109 @@ def inverse_kinematics(
                 "throw=False to get the result with its `converged` flags"
             )
     return res
+
+
+def coordinate_uncertainty(
+    skel: Skeleton,
+    q: Float[_In, "nframe nq"],
+    marker_targets: Float[_In, "nframe nmarker 3"],
+    weights: Float[_In, "*wframe nmarker"],
+    *,
+    noise: float = 1e-3,
+    coordinate_weight: Float[_In, " nq"] | None = None,
+    locked: Sequence[bool] | np.ndarray | None = None,
+    expand=None,
+) -> Float[Array, "nframe nv"]:
+    """How well the markers determine each coordinate: its standard deviation per frame.
+
+    The spread of the IK solution when every measured marker coordinate carries independent
+    noise of standard deviation ``noise`` [m], to first order about the solution ``q``
+    (Gauss-Newton): with ``J`` the Jacobian of the weighted residual of the module docstring
+    with respect to the free tangent coordinates, ``A = J^T J`` (coordinate tasks included)
+    and ``B = noise^2 J_m^T diag(w_i / W) J_m`` (marker rows only),
+    ``cov = A^-1 B A^-1``. A coordinate that the markers hardly move (a forearm rotation seen
+    by two wrist markers close to its axis) gets a large value: an IK solver that stops early
+    can leave it far from the optimum, and the data say little about it either way.
+
+    Args:
+        skel: skeleton with markers.
+        q: IK solution (nframe, nq), e.g. ``IKResult.q``.
+        marker_targets: measured positions [m], (nframe, nmarker, 3), NaN where missing.
+        weights: marker weights, (nmarker,) or (nframe, nmarker), >= 0.
+        noise: marker noise standard deviation [m] per axis (default 1 mm), > 0.
+        coordinate_weight: weights (nq,) of coordinate tasks, if the IK had them.
+        locked: (nq,) booleans: coordinates that were not solved for (standard deviation 0).
+        expand: the coupled-coordinate map used by the IK, if any.
+
+    Returns:
+        Standard deviations (nframe, nv) in the speeds' layout [rad or m]; 0 for locked
+        coordinates, ``inf`` for those the markers do not determine at all.
+
+    Raises:
+        ValueError: on shapes that do not fit the skeleton or a non-positive ``noise``.
+    """
+    if not skel.marker_names:
+        raise ValueError("`skel` has no markers; coordinate uncertainty needs model markers")
+    if not (np.isfinite(noise) and noise > 0):
+        raise ValueError(f"`noise` must be a positive marker noise in metres, got {noise}")
+    dtype = jnp.result_type(skel.marker_pos, jnp.asarray(q).dtype)
+    targets = _check_targets(skel, marker_targets, dtype).astype(dtype)
+    nframe, nmarker = targets.shape[:2]
+    q = jnp.asarray(q, dtype)
+    if q.shape != (nframe, skel.nq):
+        raise ValueError(
+            f"`q` must have shape (nframe, nq) = ({nframe}, {skel.nq}) like `marker_targets`, "
+            f"got {q.shape}"
+        )
+    w = _check_weights(weights, nframe, nmarker, dtype)
+    cw = None
+    if coordinate_weight is not None:
+        _, cw = _check_tasks(
+            skel, CoordinateTasks(jnp.zeros(skel.nq, dtype), coordinate_weight), 1, dtype
+        )
+    st = _structure(skel, _as_mask(skel, locked, "locked"))
+    return _uncertainty(skel, st, q, targets, w, cw, jnp.asarray(noise, dtype), expand)
+
+
+@eqx.filter_jit
+def _uncertainty(skel, st, q, targets, w, cw, noise, expand):
+    nfree = len(st.free_v)
+    free_v = np.asarray(st.free_v, dtype=np.int32)
+    dtype = q.dtype
+    if nfree == 0:
+        return jnp.zeros(q.shape[:1] + (skel.nv,), dtype)
+    qidx = np.asarray(st.free_q, dtype=np.int64)
+    scalar_np = qidx >= 0
+    slot = np.full(st.nv, nfree)
+    slot[free_v] = np.arange(nfree)
+
+    def one(qf, m, wm):
+        scale, _ = _weighting(m, wm)
+
+        def q_full(x):
+            y = retract(skel, qf, jnp.concatenate([x, jnp.zeros(1, dtype)])[slot])
+            return y if expand is None else expand(y)
+
+        dq = jax.jacfwd(q_full)(jnp.zeros(nfree, dtype))
+        if skel.nq == skel.nv:
+            Jv, _ = marker_velocity_jacobian_and_positions(skel, q_full(jnp.zeros(nfree, dtype)))
+            Jm = jnp.einsum("kav,vf->kaf", Jv, dq)
+        else:
+            Jm = jax.jacfwd(lambda x: _marker_world(skel, q_full(x)))(jnp.zeros(nfree, dtype))
+        Js = (Jm * scale[:, None, None]).reshape(-1, nfree)  # rows of the weighted residual
+        row_var = jnp.repeat(scale * scale, 3) * noise * noise
+        if cw is not None:  # a coordinate task: a noise-free row sqrt(c_j) on coordinate j
+            c = (
+                jnp.zeros(nfree, dtype)
+                .at[np.nonzero(scalar_np)[0]]
+                .set(jnp.where(cw > 0, cw, 0.0)[qidx[scalar_np]])
+            )
+            Js = jnp.concatenate([Js, jnp.diag(jnp.sqrt(c))])
+            row_var = jnp.concatenate([row_var, jnp.zeros(nfree, dtype)])
+        sd = _gauss_newton_sd(Js, row_var)
+        return jnp.zeros(skel.nv, dtype).at[free_v].set(sd)
+
+    return jax.vmap(one)(q, targets, w)
 
 
 def _v_of_q(skel: Skeleton) -> np.ndarray:

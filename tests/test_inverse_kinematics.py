@@ -39,7 +39,7 @@ N3D = 6  # frames of the 3d tests (one shape, so the solver compiles once per va
 def leg(kind="3d"):
     """Pelvis-thigh-shank-foot chain.
 
-    "3d": free root, ball hip, hinge knee/ankle, slide at the ankle (nq 17, nv 15).
+    "3d": free root, ball hip, hinge knee/ankle, slide at the ankle (nq 14, nv 12).
     "planar": slides x/z + hinge root, hinge hip/knee/ankle (all scalar coordinates).
     """
     if kind == "3d":
@@ -366,6 +366,65 @@ def test_nonconverged_frames_raise_with_throw():
 
 
 # ---------------------------------------------------------------------------------------------
+# how well the markers determine each coordinate
+
+
+def test_coordinate_sd_matches_the_spread_of_solutions_under_marker_noise():
+    """Monte Carlo: one pose, 400 noisy copies of its markers (unequal weights), each solved
+    on its own; the spread of the solutions is the predicted standard deviation."""
+    from jaxbio.inverse_kinematics import coordinate_uncertainty
+
+    skel = leg("planar")
+    rng = np.random.default_rng(21)
+    q_true = np.array([0.1, 1.0, 0.2, -0.3, -0.6, 0.25, 0.01])
+    n, sigma = 400, 0.004
+    clean = synth(skel, np.tile(q_true, (n, 1)))
+    noisy = clean + rng.normal(0.0, sigma, clean.shape)
+    w = np.linspace(0.5, 2.0, 12)
+    res = inverse_kinematics(
+        skel, noisy, w, q0=q_true, warm_start=False, init="q0", tol=1e-12, marker_noise=sigma,
+        throw=True,
+    )  # fmt: skip
+    spread = np.asarray(res.q - q_true).std(axis=0)
+    predicted = np.asarray(res.coordinate_sd).mean(axis=0)
+    np.testing.assert_allclose(spread, predicted, rtol=0.12)
+    # the standalone function at the same solutions agrees with the solver's own
+    sd = coordinate_uncertainty(skel, res.q, noisy, w, noise=sigma)
+    np.testing.assert_allclose(np.asarray(sd), np.asarray(res.coordinate_sd), rtol=1e-8)
+
+
+def test_coordinate_sd_locked_unobserved_and_ball_joints():
+    from jaxbio.inverse_kinematics import coordinate_uncertainty
+
+    skel = leg()  # free root, ball hip: nq 14, nv 12
+    q = random_q3d(np.random.default_rng(22), N3D)
+    m = synth(skel, q) + np.random.default_rng(23).normal(0.0, 0.002, (N3D, 12, 3))
+    locked = np.zeros(skel.nq, bool)
+    locked[13] = True  # the ankle slide
+    res = inverse_kinematics(skel, m, np.ones(12), q0=q, warm_start=False, locked=locked)
+    sd = np.asarray(res.coordinate_sd)
+    assert sd.shape == (N3D, skel.nv)
+    assert np.all(sd[:, 11] == 0.0)  # locked: not solved for
+    assert np.all(np.isfinite(sd[:, :11])) and np.all(sd[:, :11] > 0)
+    sd2 = coordinate_uncertainty(skel, res.q, m, np.ones(12), locked=locked)
+    np.testing.assert_allclose(np.asarray(sd2), sd, rtol=1e-8)
+    # twice the noise, twice the spread
+    sd4 = coordinate_uncertainty(skel, res.q, m, np.ones(12), noise=2e-3, locked=locked)
+    np.testing.assert_allclose(np.asarray(sd4), 2 * sd, rtol=1e-12)
+    # without the foot's markers the ankle is not determined at all
+    w = np.ones(12)
+    w[9:] = 0.0
+    blind = np.asarray(coordinate_uncertainty(skel, res.q, m, w, locked=locked))
+    assert np.all(np.isinf(blind[:, 10])) and np.all(np.isfinite(blind[:, :10]))
+    with pytest.raises(ValueError, match="noise"):
+        coordinate_uncertainty(skel, res.q, m, np.ones(12), noise=0.0)
+    with pytest.raises(ValueError, match="`q` must have shape"):
+        coordinate_uncertainty(skel, res.q[:2], m, np.ones(12))
+    with pytest.raises(ValueError, match="marker_noise"):
+        inverse_kinematics(skel, m, np.ones(12), marker_noise=-1.0)
+
+
+# ---------------------------------------------------------------------------------------------
 # OpenSim: the Hamner running trial (37 coordinates, ~8 cm marker RMS: many local minima)
 
 HAMNER = DATA / "opensim_hamner2010_running"
@@ -448,3 +507,84 @@ def test_hamner_ik_cli_matches_opensim(tmp_path):
     rms = np.sqrt((np.where(rot, np.degrees(d), d) ** 2).mean(0))
     assert rms[rot].max() < 0.05  # degrees
     assert rms[~rot].max() < 1e-4  # metres
+
+
+def _opensim_ik(osim, setup, model, trc, out, accuracy, end_time):
+    tool = osim.InverseKinematicsTool(str(setup))
+    m = osim.Model(str(model))
+    m.initSystem()
+    tool.setModel(m)
+    tool.setMarkerDataFileName(str(trc))
+    tool.set_accuracy(accuracy)
+    tool.setStartTime(0.0)
+    tool.setEndTime(end_time)
+    tool.setOutputMotionFileName(str(out))
+    tool.setResultsDir(str(out.parent / "osim_results"))
+    tool.set_report_errors(False)
+    tool.run()
+
+
+@pytest.mark.slow
+@pytest.mark.oracle
+def test_well_fitting_trial_recovers_the_motion_where_opensim_default_accuracy_stops_short(
+    tmp_path,
+):
+    """Markers of the Hamner model placed by a known motion plus 1 mm noise: a trial that fits
+    (marker RMS ~1 mm). jaxbio's IK recovers the motion and equals OpenSim run to convergence;
+    OpenSim at the setup's accuracy (1e-4) stops early in weakly observed coordinates (forearm
+    pronation ~13 deg from the optimum, whose cost it exceeds several-fold)."""
+    if not (HAMNER / "Setup_IK.xml").is_file():
+        pytest.skip("shared Hamner data not available")
+    osim = pytest.importorskip("opensim")
+    osim.Logger.setLevelString("error")
+    from jaxbio.cli import main
+    from jaxbio.cli_ik import ik_problem
+    from jaxbio.inverse_kinematics import _residual
+    from jaxbio.io.opensim import expand_coupled, load_osim_with_info, world_to_osim
+    from jaxbio.io.opensim_files import read_trc, write_trc
+    from jaxbio.io.opensim_setup import read_ik_setup
+
+    model = HAMNER / "outputReference" / "subject02_scaled.osim"
+    setup = HAMNER / "Setup_IK.xml"
+    skel, info = load_osim_with_info(model)
+    n = 120
+    t_true, q_true = _hamner_q(
+        HAMNER / "produced_opensim46" / "subject02_running_ik_opensim46.mot", info
+    )
+    time, q_true = t_true.time[:n], q_true[:n]
+    x = jax.vmap(lambda q: marker_positions(skel, expand_coupled(info, q)))(jnp.asarray(q_true))
+    x = np.asarray(world_to_osim(x)) + np.random.default_rng(0).normal(0.0, 1e-3, x.shape)
+    trc = write_trc(tmp_path / "fit.trc", (time, list(skel.marker_names), x))
+    out = tmp_path / "ours.mot"
+    rc = main(["ik", "--setup", str(setup), "--model", str(model), "--markers", str(trc),
+               "--out", str(out), "-q"])  # fmt: skip
+    assert rc == 0
+    _opensim_ik(osim, setup, model, trc, tmp_path / "os_default.mot", 1e-4, time[-1])
+    _opensim_ik(osim, setup, model, trc, tmp_path / "os_tight.mot", 1e-8, time[-1])
+    q = {k: _hamner_q(tmp_path / f"{k}.mot", info)[1] for k in ("ours", "os_default", "os_tight")}
+
+    prob = ik_problem(skel, info, read_trc(trc), read_ik_setup(setup).tasks)
+    w = jnp.asarray(prob["weights"])
+    cost = jax.jit(
+        jax.vmap(lambda qq, tg: 0.5 * jnp.sum(_residual(skel, qq, tg, w, None, None)[0] ** 2))
+    )
+    c = {k: np.asarray(cost(jnp.asarray(v), jnp.asarray(prob["targets"]))) for k, v in q.items()}
+    assert np.all(c["ours"] <= c["os_tight"] * (1 + 1e-6))
+    assert np.all(c["ours"] <= c["os_default"] * (1 + 1e-9))
+    assert c["os_default"].mean() > 2 * c["ours"].mean()  # OpenSim at 1e-4 is not at the optimum
+
+    rot = np.array([co.motion_type == "rotational" for co in info.coordinates])
+
+    def rms(a, b):
+        d = a - b
+        return np.sqrt((np.where(rot, np.degrees(d), d) ** 2).mean(0))
+
+    assert rms(q["ours"], q["os_tight"])[rot].max() < 0.02  # degrees
+    assert rms(q["ours"], q["os_tight"])[~rot].max() < 1e-4  # metres
+    names = np.array([co.name for co in info.coordinates])
+    to_truth = dict(zip(names[rot], rms(q["ours"], q_true)[rot], strict=True))
+    # 1 mm of marker noise moves the well-observed angles < 0.5 deg and the forearm's ~1.2 deg
+    assert max(v for k, v in to_truth.items() if not k.startswith("pro_sup")) < 0.5
+    assert max(to_truth["pro_sup_r"], to_truth["pro_sup_l"]) < 2.0
+    # OpenSim at its default accuracy: pronation stuck ~13 deg away from the optimum
+    assert rms(q["os_default"], q["ours"])[list(names).index("pro_sup_r")] > 5.0
