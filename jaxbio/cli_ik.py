@@ -357,7 +357,9 @@ def run_ik_setup(
     rot = np.array([c.motion_type == "rotational" for c in info.coordinates])
     shown = np.where(rot, np.degrees(sd), sd * 1e3)
     med = np.median(shown, axis=0)
-    weak = [i for i in np.argsort(-med) if med[i] > 0][:3]
+    # ranked among the angles (degrees and millimetres do not compare), else the translations
+    pool = rot if (rot & (med > 0)).any() else ~rot
+    weak = [i for i in np.argsort(-med) if med[i] > 0 and pool[i]][:3]
     say(f"least determined by the markers ({marker_noise * 1e3:g} mm noise moves them, median "
         "over frames): " + ", ".join(
             f"{info.coordinate_names[i]} {med[i]:.2g} {'deg' if rot[i] else 'mm'}" for i in weak

@@ -586,5 +586,13 @@ def test_well_fitting_trial_recovers_the_motion_where_opensim_default_accuracy_s
     # 1 mm of marker noise moves the well-observed angles < 0.5 deg and the forearm's ~1.2 deg
     assert max(v for k, v in to_truth.items() if not k.startswith("pro_sup")) < 0.5
     assert max(to_truth["pro_sup_r"], to_truth["pro_sup_l"]) < 2.0
+    # the predicted spread for 1 mm of noise (written by jaxbio ik) is the actual error
+    from jaxbio.io.opensim_files import read_table
+
+    sd = read_table(tmp_path / "run_ik_coordinate_sd.sto")
+    assert sd.in_degrees and sd.labels == read_table(out).labels
+    for c in ("pro_sup_r", "hip_flexion_l", "knee_angle_r", "arm_rot_l"):
+        predicted = float(np.median(sd.column(c)))
+        assert 0.7 < to_truth[c] / predicted < 1.4, (c, to_truth[c], predicted)
     # OpenSim at its default accuracy: pronation stuck ~13 deg away from the optimum
     assert rms(q["os_default"], q["ours"])[list(names).index("pro_sup_r")] > 5.0
