@@ -12,11 +12,11 @@ fictitious sections (the seated pushing paper, Fig. 3).
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
 
 from . import _tree, _unrolled
-from . import spatial as sp
 from .loads import ExternalLoads
 from .skeleton import Skeleton, check_q
 
@@ -160,80 +160,64 @@ def bias_forces(
 def mass_matrix(skel: Skeleton, q: Float[Array, " nq"]) -> Float[Array, "nv nv"]:
     """Joint-space inertia matrix M(q) by the composite rigid body algorithm (CRBA).
 
-    Featherstone 2008, Table 6.2, with composite inertias kept at each node's origin in world
-    orientation as (mass, first moment h = m c, rotational inertia about the origin).
+    Featherstone 2008, sec. 6.2, with every quantity in world orientation about one reference
+    point (the first node's origin): there the composite inertia of a subtree is the plain sum
+    of its bodies' (mass, first moment, rotational inertia), and
+    ``M[i, j] = S_i^T I_c(j) S_j`` for the speed ``i`` on the path from the root to the deeper
+    speed ``j`` (``I_c(j)``: the composite inertia of the subtree that ``j`` moves; 0 when
+    neither speed is on the other's path). The subtree sums and the pairs are static 0/1
+    masks of the tree, so the program is a few vectorised products whatever the depth (the
+    recursive form, unrolled per node pair, compiled for a minute on a 43-speed model).
     """
     check_q(skel, q)
     nv = skel.nv
     dtype = jnp.result_type(q, skel.mass)
-    pl, st = _tree.forward(skel, q, subspace=True)
-    eye = jnp.eye(3, dtype=dtype)
-    # per node composite inertia (m, h, J) and position, as Python lists over nodes
-    nnode = len(pl.node_parent)
-    m_s, c_s, J_s = _tree.slot_mass_arrays(skel, pl)
-    m = _tree.slot_rows(pl, m_s, pl.node_slot).astype(dtype)
-    c = _tree.slot_rows(pl, c_s, pl.node_slot).astype(dtype)
-    J = _tree.slot_rows(pl, J_s, pl.node_slot).astype(dtype)
-    R = st.rows("R", pl.node_slot)
-    p = st.rows("p", pl.node_slot)
-    r = _tree._v_matvec(R, c)
-    J_w = _tree._v_matmul(_tree._v_matmul(R, J), jnp.swapaxes(R, 1, 2))
-    rr = (r * r).sum(-1)
-    J_o = J_w + m[:, None, None] * (rr[:, None, None] * eye - r[:, :, None] * r[:, None, :])
-    mh = m[:, None] * r
-    mc = [m[k] for k in range(nnode)]
-    hc = [mh[k] for k in range(nnode)]
-    Jc = [J_o[k] for k in range(nnode)]
-    pos = [p[k] for k in range(nnode)]
-    for nd in reversed(range(nnode)):
-        par = pl.node_parent[nd]
-        if par >= 0:
-            d = pos[nd] - pos[par]
-            mi, hi, Ji = mc[nd], hc[nd], Jc[nd]
-            # shift to the parent origin: h' = h + m d;
-            # J' = J + m(|d|^2 I - d d^T) + 2 (d.h) I - d h^T - h d^T
-            J_shift = (
-                Ji
-                + mi * (sp.dot(d, d) * eye - d[:, None] * d[None, :])
-                + 2 * sp.dot(d, hi) * eye
-                - d[:, None] * hi[None, :]
-                - hi[:, None] * d[None, :]
-            )
-            mc[par] = mc[par] + mi
-            hc[par] = hc[par] + hi + mi * d
-            Jc[par] = Jc[par] + J_shift
-    # dof rows: node of each dof and its subspace at the node origin
-    slot_node = {int(s): k for k, s in enumerate(pl.node_slot)}
-    dof_node = [slot_node[int(s)] for s in pl.dof_slot]
-    ang_d, lin_d = st.dof_array(pl, "ang"), st.dof_array(pl, "lin")
-    dof_ang = [ang_d[a] for a in range(nv)]
-    dof_lin = [lin_d[a] for a in range(nv)]
-    node_dofs = [[] for _ in range(nnode)]
-    for a, nd in enumerate(dof_node):
-        node_dofs[nd].append(a)
-    M = [[None] * nv for _ in range(nv)]
-    for a in range(nv):
-        nd = dof_node[a]
-        s_ang, s_lin = dof_ang[a], dof_lin[a]
-        m, h, J = mc[nd], hc[nd], Jc[nd]
-        # spatial momentum of the composite body under unit motion s, at the node origin
-        f = m * s_lin + sp.cross(s_ang, h)
-        n = sp.matvec(J, s_ang) + sp.cross(h, s_lin)
-        node = nd
-        while node >= 0:
-            for b in node_dofs[node]:
-                if b <= a:
-                    val = sp.dot(dof_ang[b], n) + sp.dot(dof_lin[b], f)
-                    M[a][b] = val
-                    M[b][a] = val
-            par = pl.node_parent[node]
-            if par >= 0:
-                n = n + sp.cross(pos[node] - pos[par], f)
-            node = par
-    zero = jnp.zeros((), dtype)
     if nv == 0:
         return jnp.zeros((0, 0), dtype)
-    return jnp.stack([jnp.stack([x if x is not None else zero for x in row]) for row in M])
+    pl, st = _tree.forward(skel, q, subspace=True)
+    m_s, c_s, J_s = _tree.slot_mass_arrays(skel, pl)
+    m = _tree.slot_rows(pl, m_s, pl.node_slot).astype(dtype)  # (nnode,)
+    c = _tree.slot_rows(pl, c_s, pl.node_slot).astype(dtype)  # (nnode, 3) CoM, node frame
+    J = _tree.slot_rows(pl, J_s, pl.node_slot).astype(dtype)  # (nnode, 3, 3) about the CoM
+    R = st.rows("R", pl.node_slot)
+    p = st.rows("p", pl.node_slot)
+    ref = p[0]
+    x = p - ref + _tree._v_matvec(R, c)  # CoM about the reference point
+    J_w = _tree._v_matmul(_tree._v_matmul(R, J), jnp.swapaxes(R, 1, 2))
+    eye = jnp.eye(3, dtype=dtype)
+    xx = (x * x).sum(-1)
+    I_o = J_w + m[:, None, None] * (xx[:, None, None] * eye - x[:, :, None] * x[:, None, :])
+    # subtree sums (node k's composite: k and its descendants), elementwise so that no matrix
+    # product goes through reduced-precision GPU matmul units
+    nnode = len(pl.node_parent)
+    sub = np.zeros((nnode, nnode))
+    for k in range(nnode):
+        a = k
+        while a >= 0:
+            sub[a, k] = 1.0
+            a = int(pl.node_parent[a])
+    slot_node = {int(sl): k for k, sl in enumerate(pl.node_slot)}
+    dof_node = np.array([slot_node[int(sl)] for sl in pl.dof_slot], dtype=np.int32)
+    # composite of the subtree each speed moves, gathered per speed: (nv, nnode) mask
+    mask = jnp.asarray(sub[dof_node], dtype)
+    mc = (mask * m[None, :]).sum(1)  # (nv,)
+    hc = (mask[:, :, None] * (m[:, None] * x)[None]).sum(1)  # (nv, 3) first moment
+    Ic = (mask[:, :, None, None] * I_o[None]).sum(1)  # (nv, 3, 3)
+    # subspaces about the reference point: linear part of the velocity there
+    w = st.dof_array(pl, "ang")
+    v = st.dof_array(pl, "lin") - jnp.cross(w, st.rows("p", pl.dof_slot) - ref)
+    # momentum of each speed's composite under its unit motion
+    f = mc[:, None] * v + jnp.cross(w, hc)
+    n = _tree._v_matvec(Ic, w) + jnp.cross(hc, v)
+    X = (w[:, None, :] * n[None, :, :]).sum(-1) + (v[:, None, :] * f[None, :, :]).sum(-1)
+    # X[i, j] = S_i . (I_c(j) S_j): valid where speed i is on the path to speed j
+    on_path = sub[dof_node][:, dof_node] > 0  # on_path[i, j]: node(i) ancestor-or-self of node(j)
+    # one entry of every symmetric pair (speeds of one node: the one with i <= j), mirrored,
+    # so that M is exactly symmetric
+    i_le_j = np.arange(nv)[:, None] <= np.arange(nv)[None, :]
+    use = on_path & (~on_path.T | i_le_j)
+    mirror = use.T & ~np.eye(nv, dtype=bool)
+    return jnp.where(jnp.asarray(use), X, 0.0) + jnp.where(jnp.asarray(mirror), X.T, 0.0)
 
 
 def forward_dynamics(
