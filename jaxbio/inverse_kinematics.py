@@ -511,7 +511,7 @@ def _gauss_newton_sd(J, row_var):
     A = J.T @ J
     B = (J * row_var[:, None]).T @ J
     lam, V = jnp.linalg.eigh(A)
-    ok = lam > jnp.max(lam) * 1e3 * jnp.finfo(dtype).eps * n
+    ok = lam > jnp.max(lam) * 10 * jnp.finfo(dtype).eps * n
     inv = jnp.where(ok, 1.0 / jnp.where(ok, lam, 1.0), 0.0)
     Ainv = (V * inv) @ V.T
     var = jnp.diagonal(Ainv @ B @ Ainv)

@@ -312,6 +312,9 @@ def test_float32_smoke_and_dtype_preserved():
     res = inverse_kinematics(skel, m, np.ones(12, np.float32), tol=1e-5)
     assert res.q.dtype == jnp.float32 and res.marker_rms.dtype == jnp.float32
     assert float(np.max(res.marker_rms)) < 1e-4
+    assert res.coordinate_sd.dtype == jnp.float32
+    ref = inverse_kinematics(leg(), m.astype(np.float64), np.ones(12), tol=1e-10)
+    np.testing.assert_allclose(res.coordinate_sd, ref.coordinate_sd, rtol=1e-3)
 
 
 # ---------------------------------------------------------------------------------------------
