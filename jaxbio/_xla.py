@@ -45,3 +45,56 @@ def compile_first_accepted(lowered, option_sets=FAST_COMPILE_CANDIDATES):
             if "compile option" not in str(err):
                 raise
     return lowered.compile()
+
+
+# XLA CPU's classic (non-MLIR) fusion emitters, at full LLVM optimisation: the IK solver's
+# program compiles in 3.9-4.4 s instead of 5.4-6.0 s (the Hamner model) and runs as fast.
+CLASSIC_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
+
+
+@functools.cache
+def classic_emitter_options() -> dict:
+    """The classic-emitter options where they apply, else ``{}``.
+
+    :data:`CLASSIC_EMITTERS` where the default back end is the CPU and XLA knows the option;
+    ``{}`` otherwise (GPU programs keep XLA's defaults).
+    """
+    if jax.default_backend() != "cpu":
+        return {}
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=CLASSIC_EMITTERS).lower(1.0).compile()
+        return dict(CLASSIC_EMITTERS)
+    except Exception:  # an XLA build without the option
+        return {}
+
+
+def filter_jit_with_options(fn, options):
+    """``equinox.filter_jit`` with XLA compiler options.
+
+    Arrays are traced, everything else is static (hashed), and each static configuration
+    compiles once with ``options()``.
+
+    ``options`` is called at the first compilation (so that probing the back end waits until
+    it is needed).
+    """
+    import equinox as eqx
+
+    cache: dict = {}
+
+    @functools.wraps(fn)
+    def wrapped(*args):
+        dyn, static = eqx.partition(args, eqx.is_array)
+        leaves, treedef = jax.tree_util.tree_flatten(static)
+        key = (treedef, tuple(leaves))
+        f = cache.get(key)
+        if f is None:
+
+            def inner(d):
+                return fn(*eqx.combine(d, static))
+
+            inner.__name__ = getattr(fn, "__name__", "inner")
+            f = jax.jit(inner, compiler_options=options() or None)
+            cache[key] = f
+        return f(dyn)
+
+    return wrapped

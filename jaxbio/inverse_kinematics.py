@@ -35,6 +35,7 @@ independent frames (``vmap``) from an initial pose. Every frame runs at most its
 budget and stops early (masked, under ``vmap``) once converged.
 """
 
+import functools
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -44,6 +45,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import spatial as sp
+from ._xla import classic_emitter_options, filter_jit_with_options
 from .kinematics import forward_kinematics, marker_velocity_jacobian_and_positions
 from .skeleton import Skeleton
 
@@ -782,7 +784,7 @@ def _errors(x, marker_targets, weights):
     return jnp.where(use, d, jnp.nan), rms, mx
 
 
-@eqx.filter_jit
+@functools.partial(filter_jit_with_options, options=classic_emitter_options)
 def _run(skel, st, frames: _Frame, cw, lo, hi, table, tol, warm, carry, expand):
     """Solve a block of frames; ``carry`` = (q, S, cost) of the frame before the block (warm).
 
