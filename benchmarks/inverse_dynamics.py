@@ -105,10 +105,15 @@ def worker(args):
             if args.fast_compile:
                 engines.append(("jaxbio-O0", f))
                 engines.append(("jaxbio-unrolled-O0", f_unrolled))
+            if args.classic:
+                engines.append(("jaxbio-classic", f))
+                engines.append(("jaxbio-unrolled-classic", f_unrolled))
             if args.grad:
                 engines.append(("jaxbio-grad", grads["levels"]))
                 if args.fast_compile:
                     engines.append(("jaxbio-grad-O0", grads["levels"]))
+                if args.classic:
+                    engines.append(("jaxbio-grad-classic", grads["levels"]))
                 if args.grad_unrolled:
                     engines.append(("jaxbio-unrolled-grad", grads["unrolled"]))
             if (
@@ -129,6 +134,13 @@ def worker(args):
                         comp = fn.lower(*xs).compile(opts)
                     except Exception:  # noqa: BLE001 - option unknown to this XLA build
                         continue
+                elif eng.endswith("-classic"):
+                    # jaxbio.compiler_options(): XLA CPU's classic fusion emitters at full
+                    # LLVM optimisation ({} on GPUs: then the row repeats the default one)
+                    opts = jaxbio.compiler_options()
+                    if not opts:
+                        continue
+                    comp = fn.lower(*xs).compile(opts)
                 else:
                     comp = fn.lower(*xs).compile()
                 t_compile = time.perf_counter() - t0
@@ -182,6 +194,12 @@ def main():
         help="also time jaxbio compiled with XLA CPU fast-compile options (CPU only)",
     )
     ap.add_argument(
+        "--classic",
+        action="store_true",
+        help="also time jaxbio compiled with jaxbio.compiler_options() (XLA CPU's classic "
+        "fusion emitters; CPU only)",
+    )
+    ap.add_argument(
         "--grad",
         action="store_true",
         help="also time jax.grad of sum(tau) with respect to q (level engine)",
@@ -229,6 +247,7 @@ def main():
         ]
         cmd += ["--skip-mjx"] * args.skip_mjx + ["--skip-c"] * args.skip_c
         cmd += ["--fast-compile"] * args.fast_compile + ["--grad"] * args.grad
+        cmd += ["--classic"] * args.classic
         cmd += ["--grad-unrolled"] * args.grad_unrolled
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:

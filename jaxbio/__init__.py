@@ -1,6 +1,7 @@
 """jaxbio: differentiable biomechanics of the human body in JAX."""
 
 from . import anthropometry, forceplates, signals
+from ._xla import compiler_options
 from .dynamics import (
     InverseDynamicsResult,
     bias_forces,
@@ -36,6 +37,7 @@ __all__ = [
     "body_jacobian",
     "center_of_mass",
     "com_jacobian",
+    "compiler_options",
     "forward_dynamics",
     "forward_kinematics",
     "inverse_dynamics",

@@ -31,12 +31,12 @@ acceleration, ``a`` spatial linear acceleration at the origin (classical minus w
 import functools
 from dataclasses import dataclass
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import spatial as sp
+from ._xla import classic_emitter_options, filter_jit_with_options
 
 
 @dataclass(frozen=True)
@@ -462,7 +462,7 @@ def forward(skel, q, qd=None, qdd=None, subspace=False) -> tuple[Plan, TreeState
     return pl, TreeState(soa, subspace)
 
 
-@eqx.filter_jit
+@functools.partial(filter_jit_with_options, options=classic_emitter_options)
 def _forward_arrays(skel, q, qd, qdd, subspace):
     """The arrays of :func:`forward`, jitted.
 

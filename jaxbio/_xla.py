@@ -82,19 +82,40 @@ def filter_jit_with_options(fn, options):
     cache: dict = {}
 
     @functools.wraps(fn)
-    def wrapped(*args):
-        dyn, static = eqx.partition(args, eqx.is_array)
+    def wrapped(*args, **kwargs):
+        dyn, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(static)
-        key = (treedef, tuple(leaves))
+        # inside a trace (an outer jit, grad or vmap) the call is a nested jit, which takes no
+        # compiler options: the outermost jit's apply
+        nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(dyn))
+        key = (treedef, tuple(leaves), nested)
         f = cache.get(key)
         if f is None:
 
             def inner(d):
-                return fn(*eqx.combine(d, static))
+                a, kw = eqx.combine(d, static)
+                return fn(*a, **kw)
 
             inner.__name__ = getattr(fn, "__name__", "inner")
-            f = jax.jit(inner, compiler_options=options() or None)
+            f = jax.jit(inner, compiler_options=None if nested else (options() or None))
             cache[key] = f
         return f(dyn)
 
     return wrapped
+
+
+def compiler_options() -> dict:
+    """XLA compiler options that jaxbio's own programs use, for your ``jax.jit`` calls.
+
+    On the CPU: XLA's classic fusion emitters at full LLVM optimisation. They compile the level
+    engine and its gradients faster and run them faster (BENCHMARKS.md, human44 batched, float32,
+    1e4 frames: inverse dynamics 46 -> 37 us/frame, its gradient 147 -> 121 us/frame, both
+    compiled in 13.2 s instead of 16.7 s) and the IK solver's program compiles in 4 s instead of
+    6. Not for the unrolled engine (``method="unrolled"``), which ran slower with them at 1e4
+    frames and more. On other back ends, or an XLA build without the option, ``{}``. A ``jit``
+    of yours decides the options of everything inside it, jaxbio's calls included::
+
+        f = jax.jit(jax.vmap(id_fn), compiler_options=jaxbio.compiler_options())
+        # or: jax.jit(...).lower(*args).compile(jaxbio.compiler_options())
+    """
+    return dict(classic_emitter_options())

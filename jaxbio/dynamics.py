@@ -10,6 +10,8 @@ floating base). It includes the actuation: it is the "internal effort" of the me
 fictitious sections (the seated pushing paper, Fig. 3).
 """
 
+import functools
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -17,6 +19,7 @@ from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
 
 from . import _tree, _unrolled
+from ._xla import classic_emitter_options, filter_jit_with_options
 from .loads import ExternalLoads
 from .skeleton import Skeleton, check_q
 
@@ -58,7 +61,7 @@ def _check_loads(skel: Skeleton, loads: ExternalLoads | None):
             raise ValueError(f"`loads` acts on body index {b}, not in [0, {skel.nbody})")
 
 
-@eqx.filter_jit
+@functools.partial(filter_jit_with_options, options=classic_emitter_options)
 def _rnea(skel: Skeleton, q, qd, qdd, loads, gravity=True):
     """Recursive Newton-Euler algorithm (Featherstone 2008, Table 5.1).
 
