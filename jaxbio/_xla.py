@@ -68,6 +68,16 @@ def classic_emitter_options() -> dict:
         return {}
 
 
+def _inside_trace() -> bool:
+    """Whether a JAX trace (``jit``, ``grad``, ``vmap``...) is in progress, where known."""
+    try:
+        from jax._src import core as _core
+
+        return not _core.trace_state_clean()
+    except Exception:  # noqa: BLE001 - internal API of another JAX version: try and see
+        return False
+
+
 def filter_jit_with_options(fn, options):
     """``equinox.filter_jit`` with XLA compiler options.
 
@@ -87,19 +97,32 @@ def filter_jit_with_options(fn, options):
         leaves, treedef = jax.tree_util.tree_flatten(static)
         # inside a trace (an outer jit, grad or vmap) the call is a nested jit, which takes no
         # compiler options: the outermost jit's apply
-        nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(dyn))
-        key = (treedef, tuple(leaves), nested)
-        f = cache.get(key)
-        if f is None:
+        nested = _inside_trace() or any(
+            isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(dyn)
+        )
 
-            def inner(d):
-                a, kw = eqx.combine(d, static)
-                return fn(*a, **kw)
+        def get(nest):
+            key = (treedef, tuple(leaves), nest)
+            f = cache.get(key)
+            if f is None:
 
-            inner.__name__ = getattr(fn, "__name__", "inner")
-            f = jax.jit(inner, compiler_options=None if nested else (options() or None))
-            cache[key] = f
-        return f(dyn)
+                def inner(d):
+                    a, kw = eqx.combine(d, static)
+                    return fn(*a, **kw)
+
+                inner.__name__ = getattr(fn, "__name__", "inner")
+                f = jax.jit(inner, compiler_options=None if nest else (options() or None))
+                cache[key] = f
+            return f
+
+        if nested:
+            return get(True)(dyn)
+        try:
+            return get(False)(dyn)
+        except ValueError as err:  # a trace this JAX version's check did not see
+            if "top-level" not in str(err):
+                raise
+            return get(True)(dyn)
 
     return wrapped
 

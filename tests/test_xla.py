@@ -36,3 +36,6 @@ def test_filter_jit_with_options_static_arguments_nesting_and_gradients():
     np.testing.assert_allclose(g, 3 * x**2)
     outer = jax.jit(lambda y: f(y, 2) + 1.0, compiler_options=jaxbio.compiler_options() or None)
     np.testing.assert_allclose(outer(x), x**2 + 1.0)
+    # inside a trace with only concrete arguments (a closed-over array)
+    inner_const = jax.jit(lambda y: f(x, 2) + y)
+    np.testing.assert_allclose(inner_const(jnp.ones(3)), x**2 + 1.0)
