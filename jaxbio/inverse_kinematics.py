@@ -244,6 +244,38 @@ def _residual(skel, q, targets, wm, cvalue, cweight, expand=None):
     return jnp.concatenate([r_mark, _coord_residual(q, cvalue, cweight)[0]]), x
 
 
+def _marker_jacobian(skel, q, slot, nfree, expand):
+    """Marker Jacobian (nmarker, 3, nfree) and positions (nmarker, 3) at ``q``.
+
+    With respect to the free tangent unknowns (``slot``: where each speed reads the unknowns,
+    ``nfree`` for none), through the retraction and ``expand``.
+    """
+    dtype = q.dtype
+    x0 = jnp.zeros(nfree, dtype)
+
+    def step(x):
+        y = retract(skel, q, jnp.concatenate([x, jnp.zeros(1, dtype)])[slot])
+        return y if expand is None else expand(y)
+
+    if skel.nq == skel.nv:
+        # q and qd of the same layout (no ball or free joints): the coordinates' tangent is the
+        # speeds' one, so the geometric marker Jacobian (one forward pass) times the cheap
+        # derivative of the (expanded) coordinates with respect to the unknowns
+        def both(x):
+            y = step(x)
+            return y, y
+
+        dq, qf = jax.jacfwd(both, has_aux=True)(x0)
+        Jv, xm = marker_velocity_jacobian_and_positions(skel, qf)
+        return jnp.einsum("kav,vf->kaf", Jv, dq), xm
+
+    def markers(x):
+        xm = _marker_world(skel, step(x))
+        return xm, xm
+
+    return jax.jacfwd(markers, has_aux=True)(x0)
+
+
 class _Frame(eqx.Module):
     """What the solver needs of one frame (arrays only, so frames stack for scan/vmap)."""
 
@@ -304,10 +336,6 @@ def _solve(
     slot = np.full(st.nv, nfree)
     slot[free_v] = np.arange(nfree)
 
-    # with q and qd of the same layout (no ball or free joints) the coordinates' tangent is
-    # the speeds' one, and the geometric marker Jacobian applies
-    geometric = skel.nq == skel.nv
-
     def coords(q):
         return jnp.where(scalar, q[qsafe], 0.0)
 
@@ -318,25 +346,7 @@ def _solve(
         return retract(skel, q, jnp.concatenate([x, jnp.zeros(1, dtype)])[slot])
 
     def linearise(q):
-        x0 = jnp.zeros(nfree, dtype)
-        if geometric:
-            # geometric marker Jacobian (one forward pass) times the cheap derivative of the
-            # (expanded) coordinates with respect to the unknowns
-            def q_full(x):
-                y = step_q(q, x)
-                y = y if expand is None else expand(y)
-                return y, y
-
-            dq, qf = jax.jacfwd(q_full, has_aux=True)(x0)
-            Jv, xm = marker_velocity_jacobian_and_positions(skel, qf)
-            Jm = jnp.einsum("kav,vf->kaf", Jv, dq)
-        else:
-
-            def markers(x):
-                xm = _marker_world(skel, step_q(q, x), expand)
-                return xm, xm
-
-            Jm, xm = jax.jacfwd(markers, has_aux=True)(x0)
+        Jm, xm = _marker_jacobian(skel, q, slot, nfree, expand)
         r = ((xm - m) * scale[:, None]).reshape(-1)
         J = (Jm * scale[:, None, None]).reshape(-1, nfree)
         if cweight is not None:
@@ -1100,17 +1110,7 @@ def _uncertainty(skel, st, q, targets, w, cw, noise, expand):
 
     def one(qf, m, wm):
         scale, _ = _weighting(m, wm)
-
-        def q_full(x):
-            y = retract(skel, qf, jnp.concatenate([x, jnp.zeros(1, dtype)])[slot])
-            return y if expand is None else expand(y)
-
-        dq = jax.jacfwd(q_full)(jnp.zeros(nfree, dtype))
-        if skel.nq == skel.nv:
-            Jv, _ = marker_velocity_jacobian_and_positions(skel, q_full(jnp.zeros(nfree, dtype)))
-            Jm = jnp.einsum("kav,vf->kaf", Jv, dq)
-        else:
-            Jm = jax.jacfwd(lambda x: _marker_world(skel, q_full(x)))(jnp.zeros(nfree, dtype))
+        Jm, _ = _marker_jacobian(skel, qf, slot, nfree, expand)
         Js = (Jm * scale[:, None, None]).reshape(-1, nfree)  # rows of the weighted residual
         row_var = jnp.repeat(scale * scale, 3) * noise * noise
         if cw is not None:  # a coordinate task: a noise-free row sqrt(c_j) on coordinate j
