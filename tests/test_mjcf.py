@@ -210,13 +210,94 @@ def test_neutral_q_matches_qpos0_without_free_joints():
     np.testing.assert_allclose(skel.neutral_q(), m.qpos0, atol=0)
 
 
-def test_mocap_bodies_are_refused():
-    xml = (
-        '<mujoco><worldbody><body name="target" mocap="true"/>'
-        '<body name="b"><joint/><geom size="0.1"/></body></worldbody></mujoco>'
+def _mujoco_inverse(m, q, qd, qdd):
+    """MuJoCo C's pure rigid-body inverse dynamics (constraints, springs, dampers off)."""
+    m.opt.disableflags |= (
+        mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+        | mujoco.mjtDisableBit.mjDSBL_SPRING
+        | mujoco.mjtDisableBit.mjDSBL_DAMPER
     )
-    with pytest.raises(NotImplementedError, match="mocap bodies are not supported: \\['target'\\]"):
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, qdd
+    mujoco.mj_inverse(m, d)
+    return d.qfrc_inverse.copy()
+
+
+def _random_state(m, seed=0):
+    rng = np.random.default_rng(seed)
+    q = m.qpos0.copy()
+    q[:] += rng.uniform(-0.5, 0.5, m.nq)
+    for j in np.nonzero(m.jnt_type == mujoco.mjtJoint.mjJNT_FREE)[0]:
+        a = m.jnt_qposadr[j] + 3
+        q[a : a + 4] /= np.linalg.norm(q[a : a + 4])
+    return q, rng.normal(0, 2.0, m.nv), rng.normal(0, 10.0, m.nv)
+
+
+def test_mocap_bodies_are_imported_fixed_and_reported():
+    xml = (
+        '<mujoco><worldbody><body name="target" mocap="true" pos="0.3 0 1">'
+        '<geom size="0.05" mass="0.4"/></body>'
+        '<body name="b"><joint axis="0 1 0"/><geom size="0.1" pos="0 0 -0.3"/></body>'
+        "</worldbody></mujoco>"
+    )
+    m = mujoco.MjModel.from_xml_string(xml)
+    rep = import_report(m)
+    assert rep.not_imported["mocap motion (mocap bodies imported fixed at their model pose)"] == [
+        "target"
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        skel = jaxbio.load_mjcf(m)
+    assert skel.body_names == ("target", "b") and skel.nv == 1
+    q, qd, qdd = _random_state(m)
+    res = jaxbio.inverse_dynamics(skel, q, qd, qdd)
+    np.testing.assert_allclose(res.tau, _mujoco_inverse(m, q, qd, qdd), rtol=1e-12, atol=1e-12)
+    # the fixed body carries its own weight through its weld
+    np.testing.assert_allclose(res.joint_force[0], [0.0, 0.0, 0.4 * 9.81], rtol=1e-12)
+
+
+def test_model_without_bodies_is_a_clear_error():
+    xml = '<mujoco><worldbody><geom type="plane" size="1 1 1"/></worldbody></mujoco>'
+    with pytest.raises(ValueError, match="no body besides the world body"):
         jaxbio.load_mjcf(xml)
+
+
+def test_disabled_gravity_flag_is_honoured():
+    xml = """<mujoco><option><flag gravity="disable"/></option><worldbody>
+      <body><joint axis="0 1 0"/><geom type="capsule" fromto="0 0 0 0.5 0 0" size="0.05"/>
+        <body pos="0.5 0 0"><joint axis="0 1 0"/>
+          <geom type="capsule" fromto="0 0 0 0.5 0 0" size="0.05"/></body></body>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    skel = jaxbio.load_mjcf(m)
+    np.testing.assert_array_equal(skel.gravity, np.zeros(3))
+    q, qd, qdd = _random_state(m)
+    res = jaxbio.inverse_dynamics(skel, q, qd, qdd)
+    np.testing.assert_allclose(res.tau, _mujoco_inverse(m, q, qd, qdd), rtol=1e-12, atol=1e-12)
+
+
+def test_inertial_frame_within_mujoco_tolerance_of_the_body_frame_is_the_body_frame():
+    # MuJoCo's compiler treats an inertial frame a few nanometres / a rounding error of a
+    # rotation away from the body frame as the body frame (body_sameframe) and simulates that;
+    # the import must follow, or a heavy free body differs from MuJoCo by ~1e-6 relative.
+    xml = """<mujoco><worldbody>
+      <body name="heavy" pos="0 2 1.8" euler="0.1 -0.1 45"><freejoint/>
+        <inertial pos="-2.4e-9 -7.6e-10 -1.4e-9" mass="178" diaginertia="8.8218 8.8218 8.8218"/>
+        <body name="arm" pos="0.2 0 0"><joint axis="0 0 1"/>
+          <inertial pos="0.1 0 0" quat="1 1e-12 0 0" mass="2" diaginertia="0.1 0.2 0.3"/></body>
+      </body></worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    same = mujoco.mjtSameFrame
+    assert m.body_sameframe[1] == same.mjSAMEFRAME_BODY  # the premise: MuJoCo ignores ipos
+    assert m.body_sameframe[2] == same.mjSAMEFRAME_BODYROT  # ... and this iquat
+    skel = jaxbio.load_mjcf(m)
+    np.testing.assert_array_equal(skel.com[0], np.zeros(3))
+    np.testing.assert_array_equal(skel.inertia[1], np.diag(m.body_inertia[2]))
+    for seed in range(3):
+        q, qd, qdd = _random_state(m, seed)
+        ref = _mujoco_inverse(m, q, qd, qdd)
+        res = jaxbio.inverse_dynamics(skel, q, qd, qdd)
+        np.testing.assert_allclose(res.tau, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
 
 
 def test_flex_is_refused():

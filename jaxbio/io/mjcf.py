@@ -71,7 +71,11 @@ def import_report(m) -> MjcfReport:
     rep = MjcfReport(model_name=name or "model")
     skipped = rep.not_imported
     if m.ntendon:
-        skipped["tendons"] = _names(m, T.mjOBJ_TENDON, m.ntendon)
+        tn = _names(m, T.mjOBJ_TENDON, m.ntendon)
+        skipped["tendons"] = tn
+        arm = np.nonzero(np.asarray(getattr(m, "tendon_armature", np.zeros(m.ntendon))) != 0)[0]
+        if arm.size:
+            skipped["tendon armature (inertia MuJoCo adds along the tendon)"] = [tn[i] for i in arm]
     if m.nu:
         skipped["actuators"] = _names(m, T.mjOBJ_ACTUATOR, m.nu)
     if m.neq:
@@ -103,6 +107,12 @@ def import_report(m) -> MjcfReport:
         skipped["sites on the world body (not markers of the skeleton)"] = world_sites
     if fluid:
         skipped["fluid forces (option density/viscosity/wind)"] = fluid
+    mocap = np.nonzero(np.asarray(m.body_mocapid) >= 0)[0]
+    if mocap.size:
+        bn = _names(m, T.mjOBJ_BODY, m.nbody)
+        skipped["mocap motion (mocap bodies imported fixed at their model pose)"] = [
+            bn[i] for i in mocap
+        ]
     if np.any(np.asarray(m.body_gravcomp) != 0):
         bn = _names(m, T.mjOBJ_BODY, m.nbody)
         skipped["gravity compensation"] = [bn[i] for i in np.nonzero(m.body_gravcomp)[0]]
@@ -110,14 +120,23 @@ def import_report(m) -> MjcfReport:
 
 
 def _refuse_unsupported(m):
-    import mujoco
 
     if getattr(m, "nflex", 0):
         raise NotImplementedError("MJCF element <flex> (deformable bodies) is not supported")
-    if np.any(np.asarray(m.body_mocapid) >= 0):
-        bn = _names(m, mujoco.mjtObj.mjOBJ_BODY, m.nbody)
-        mocap = [bn[i] for i in np.nonzero(np.asarray(m.body_mocapid) >= 0)[0]]
-        raise NotImplementedError(f"MJCF mocap bodies are not supported: {mocap}")
+    if m.nbody < 2:
+        raise ValueError(
+            "`path_or_xml`: the MJCF model has no body besides the world body (only static "
+            "geometry), so there is no skeleton to import"
+        )
+
+
+def _gravity(m) -> np.ndarray:
+    """Gravity as MuJoCo applies it: zero when ``<flag gravity="disable"/>`` is set."""
+    import mujoco
+
+    if int(m.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_GRAVITY):
+        return np.zeros(3)
+    return np.array(m.opt.gravity, dtype=np.float64)
 
 
 def load_mjcf(path_or_xml, *, warn: bool = True) -> Skeleton:
@@ -127,6 +146,10 @@ def load_mjcf(path_or_xml, *, warn: bool = True) -> Skeleton:
     references are imported, inertias are rotated from MuJoCo's principal frame into the body
     frame, and sites become markers. Arrays are float64 numpy-backed; cast with
     ``skel.astype(jnp.float32)`` for float32 work.
+
+    Mocap bodies (``mocap="true"``, e.g. the targets of reaching tasks) are imported as bodies
+    welded to the world at their model pose, which is where MuJoCo keeps them until
+    ``data.mocap_pos``/``mocap_quat`` move them; the report lists them.
 
     Args:
         path_or_xml: path to an ``.xml`` file, an MJCF string, or a compiled ``MjModel``.
@@ -138,7 +161,8 @@ def load_mjcf(path_or_xml, *, warn: bool = True) -> Skeleton:
     Raises:
         FileNotFoundError: the path does not exist.
         NotImplementedError: the model uses an element that would change the rigid-body
-            dynamics and that jaxbio cannot represent (flex, mocap bodies).
+            dynamics and that jaxbio cannot represent (flex).
+        ValueError: the model has no body besides the world.
     """
     import mujoco
 
@@ -152,10 +176,22 @@ def load_mjcf(path_or_xml, *, warn: bool = True) -> Skeleton:
     mass = np.array(m.body_mass[1:], dtype=np.float64)
     com = np.array(m.body_ipos[1:], dtype=np.float64)
     inertia = np.zeros((nb, 3, 3))
+    # MuJoCo's compiler marks inertial frames that coincide with the body frame up to its
+    # tolerance (body_sameframe) and then ignores ipos and/or iquat in every computation;
+    # import what MuJoCo simulates, not the residue of its inertia diagonalisation.
+    same = getattr(m, "body_sameframe", None)
+    same_body = int(getattr(mujoco.mjtSameFrame, "mjSAMEFRAME_BODY", 1))
+    same_rot = int(getattr(mujoco.mjtSameFrame, "mjSAMEFRAME_BODYROT", 3))
     for i in range(nb):
-        Ri = np.zeros(9)
-        mujoco.mju_quat2Mat(Ri, m.body_iquat[i + 1])
-        Ri = Ri.reshape(3, 3)
+        sf = None if same is None else int(same[i + 1])
+        if sf == same_body:
+            com[i] = 0.0
+        if sf in (same_body, same_rot):
+            Ri = np.eye(3)
+        else:
+            Ri = np.zeros(9)
+            mujoco.mju_quat2Mat(Ri, m.body_iquat[i + 1])
+            Ri = Ri.reshape(3, 3)
         inertia[i] = Ri @ np.diag(m.body_inertia[i + 1]) @ Ri.T
     jnames = _names(m, T.mjOBJ_JOINT, m.njnt)
     joints, joint_body = [], []
@@ -192,7 +228,7 @@ def load_mjcf(path_or_xml, *, warn: bool = True) -> Skeleton:
         marker_names=tuple(snames[k] for k in keep),
         marker_body=tuple(site_body[k] for k in keep),
         marker_pos=np.array(m.site_pos[keep], dtype=np.float64).reshape(-1, 3),
-        gravity=np.array(m.opt.gravity, dtype=np.float64),
+        gravity=_gravity(m),
     )
     if skel.nq != m.nq or skel.nv != m.nv:  # pragma: no cover - guards the layout contract
         raise AssertionError(f"layout mismatch: nq {skel.nq} vs {m.nq}, nv {skel.nv} vs {m.nv}")
