@@ -51,10 +51,21 @@ SCHEMA = Table(
     {
         "model": Table(
             {
-                "source": _opt(str, "mjcf", "model file kind", choices=("mjcf", "osim")),
-                "path": _opt(
-                    str, "../shared/bench/human44.xml", "model file (relative to the config)"
+                "source": _opt(
+                    str,
+                    "mjcf",
+                    "model kind: a file ('mjcf', 'osim') or 'template' (the de Leva whole-body "
+                    "model of jaxbio.templates.whole_body_model)",
+                    choices=("mjcf", "osim", "template"),
                 ),
+                "path": _opt(
+                    str,
+                    "../shared/bench/human44.xml",
+                    "model file (relative to the config; not used by 'template')",
+                ),
+                "body_mass": _opt(float, 75.0, "template: body mass [kg]", positive=True),
+                "stature": _opt(float, 1.75, "template: body height [m]", positive=True),
+                "sex": _opt(str, "male", "template: de Leva table", choices=("male", "female")),
                 "markers": _opt(
                     str,
                     "auto",
@@ -371,11 +382,19 @@ def write_mjcf(source: Path, skel, dest: Path) -> None:
 def _load_model(cfg, base_dir: Path):
     from .identification import synthetic as syn
 
-    path = (base_dir / cfg["model"]["path"]).resolve()
+    mc = cfg["model"]
+    info = None
+    if mc["source"] == "template":
+        from .templates import whole_body_model
+
+        skel = whole_body_model(mc["body_mass"], mc["stature"], mc["sex"])
+        if mc["markers"] == "auto":
+            skel = syn.auto_markers(skel)
+        return skel, info, None
+    path = (base_dir / mc["path"]).resolve()
     if not path.is_file():
         raise ConfigError([f"model.path: no such file: {str(path)!r}"], "config")
-    info = None
-    if cfg["model"]["source"] == "mjcf":
+    if mc["source"] == "mjcf":
         from .io.mjcf import load_mjcf
 
         skel = load_mjcf(str(path), warn=False)
@@ -755,7 +774,10 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
     unc = sol.uncertainty
     if sol_b.uncertainty is not None:
         unc = dataclasses.replace(
-            unc, ml_se=sol_b.uncertainty.ml_se, trial_cov=sol_b.uncertainty.trial_cov
+            unc,
+            ml_se=sol_b.uncertainty.ml_se,
+            ml_total_se=sol_b.uncertainty.ml_total_se,
+            trial_cov=sol_b.uncertainty.trial_cov,
         )
     return eqx.tree_at(
         lambda s: (s.theta, s.trial_params, s.uncertainty),
@@ -822,7 +844,10 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
         jax.config.update("jax_enable_x64", True)
     t_start = time.time()
     base, info, model_path = _load_model(cfg, base_dir)
-    summary = {"config": cfg, "model": str(model_path)}
+    summary = {
+        "config": cfg,
+        "model": str(model_path) if model_path is not None else "template: whole_body_model",
+    }
     truth = None
     if cfg["synthetic"]["enabled"]:
         truth, trials = synthetic_data(cfg, base, say)
@@ -999,19 +1024,26 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
             if ref_key is None:
                 continue
             ref = np.asarray(tr[ref_key])[:, :, ml].sum(-1)
-            if cfg["preprocess"]["cutoff"] > 0 and ref_key == "measured_force":
-                pass
             peak = float(np.max(np.abs(ref)))
             rms = _rms(est - ref)
-            rows.append(
-                {
-                    "trial": tr["name"],
-                    "reference": ref_key,
-                    "rms_N": rms,
-                    "peak_N": peak,
-                    "rms_pct_of_peak": 100 * rms / max(peak, 1e-9),
-                }
-            )
+            row = {
+                "trial": tr["name"],
+                "reference": ref_key,
+                "rms_N": rms,
+                "peak_N": peak,
+                "rms_pct_of_peak": 100 * rms / max(peak, 1e-9),
+            }
+            tse = None if dyn.uncertainty is None else dyn.uncertainty.ml_total_se
+            if tse is not None:
+                s_k = np.asarray(tse[k, :n])
+                row["se_rms_N"] = _rms(s_k)
+                # frames where the reference lies inside the 2-SE band of the estimate
+                # (only where the force is estimated at all: SE 0 off contact)
+                on = s_k > 0
+                row["within_2se"] = (
+                    float(np.mean(np.abs(est - ref)[on] <= 2 * s_k[on])) if on.any() else None
+                )
+            rows.append(row)
         out["ml_force"] = rows
     if truth is not None:
         out["truth_errors"] = _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg)
@@ -1153,6 +1185,10 @@ def _write_outputs(cfg, out, model_path, dyn, pm, summary, trials, batch, before
     skel = dyn.skeleton
     if cfg["model"]["source"] == "mjcf":
         write_mjcf(model_path, skel, out / "model.xml")
+    elif cfg["model"]["source"] == "template":
+        from .io.mjcf import to_mjcf
+
+        _atomic_write(out / "model.xml", to_mjcf(skel, model_name="identified"))
     params = {}
     unc = dyn.uncertainty
     se = {n: s for n, s in zip(unc.names, unc.se, strict=True)} if unc else {}
@@ -1230,14 +1266,14 @@ def _plots(cfg, out, dyn, pm, summary, trials, batch, before, after, kin_sol):
     if cfg["identify"]["estimate_ml"]:
         ml = cfg["identify"]["ml_axis"]
         fig, ax = plt.subplots(B, 1, figsize=(8, 2.2 * B), squeeze=False)
-        se = dyn.uncertainty.ml_se if dyn.uncertainty is not None else None
+        se = dyn.uncertainty.ml_total_se if dyn.uncertainty is not None else None
         for k, tr in enumerate(trials):
             n = len(tr["time"])
             t = tr["time"]
             est = f_a[k, :n, :, ml].sum(-1)
             ax[k, 0].plot(t, est, label="estimated")
             if se is not None:
-                s = np.sqrt((se[k, :n] ** 2).sum(-1))
+                s = se[k, :n]
                 ax[k, 0].fill_between(t, est - 2 * s, est + 2 * s, alpha=0.3, label="2 SE")
             for key, lab in (("true_force", "true"), ("measured_force", "measured")):
                 if key in tr:
@@ -1321,6 +1357,12 @@ def results_table(summary: dict) -> str:
         lines.append(
             f"ML force {row['trial']}: RMS {row['rms_N']:.2f} N = {row['rms_pct_of_peak']:.1f} % "
             f"of peak {row['peak_N']:.1f} N ({row['reference']})"
+            + (
+                f"; SE {row['se_rms_N']:.2f} N RMS, {100 * row['within_2se']:.0f} % of frames "
+                "within 2 SE"
+                if row.get("within_2se") is not None
+                else ""
+            )
         )
     te = summary.get("truth_errors")
     if te:

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import anthropometry
-from .joints import Hinge, Slide
+from .joints import Free, Hinge, Slide
 from .skeleton import Skeleton
 
 __all__ = [
@@ -54,6 +54,7 @@ __all__ = [
     "seated_default_setup",
     "seated_posture",
     "seated_sagittal_model",
+    "whole_body_model",
 ]
 
 SEATED_SEGMENTS = (
@@ -730,3 +731,201 @@ def seated_posture(
         }
         return q, info
     return q
+
+
+# Widths of the 3D whole-body model (fractions of stature): the shoulder joint centres 0.2
+# statures apart (0.35 m at 1.75 m; Drillis & Contini's shoulder width, 0.259 statures, is
+# biacromial and so lateral to the joint centres), the hip joint centres 0.1 statures apart.
+SHOULDER_JOINT_WIDTH = 0.2
+HIP_JOINT_WIDTH = 0.1
+
+WHOLE_BODY_SEGMENTS = {
+    "pelvis": "lower_trunk",
+    "abdomen": "middle_trunk",
+    "thorax": "upper_trunk",
+    "head": "head_neck",
+    "upperarm": "upper_arm",
+    "forearm": "forearm",
+    "hand": "hand",
+    "thigh": "thigh",
+    "shank": "shank",
+    "foot": "foot",
+}
+"""Body of :func:`whole_body_model` (``r_``/``l_`` prefixed when bilateral) -> de Leva segment."""
+
+
+def whole_body_model(
+    body_mass: float,
+    stature: float,
+    sex: str = "male",
+    *,
+    lengths: Mapping[str, float] | None = None,
+    gravity: float = 9.81,
+) -> Skeleton:
+    """A 3D whole-body model of 16 segments and 41 degrees of freedom (de Leva 1996).
+
+    Bodies, in tree order: ``pelvis`` (root, free joint), ``abdomen``, ``thorax``, ``head``,
+    ``r_/l_upperarm``, ``r_/l_forearm``, ``r_/l_hand``, ``r_/l_thigh``, ``r_/l_shank``,
+    ``r_/l_foot``; masses, CoMs and principal moments of inertia from de Leva's segments
+    (:data:`WHOLE_BODY_SEGMENTS`; the trunk in three parts), scaled by ``body_mass`` and
+    ``stature`` (or the measured ``lengths``). Masses sum to ``body_mass`` exactly.
+
+    Frames: z up, x forward, y to the left; at the neutral pose the model stands upright, arms
+    hanging, feet flat on the floor (z = 0) with the ankle 0.039 statures above it. Each body's
+    origin is its proximal joint centre: the pelvis's is the mid-point of the hip joint centres
+    (MIDH), the abdomen's the omphalion level, the thorax's the xiphion level, the head's and
+    the shoulders' the suprasternale level. Joint names and axes (hinges; 3-DOF joints as
+    three hinges, flexion about y, then about x, then about z): ``lumbar_*``, ``thoracic_*``,
+    ``neck_*`` (``flex``, ``bend``, ``rot``); ``*_shoulder_flex/abd/rot``, ``*_elbow_flex``
+    (y), ``*_pronation`` (z), ``*_wrist_flex`` (x), ``*_wrist_dev`` (y); ``*_hip_flex/add/rot``,
+    ``*_knee_flex`` (y), ``*_ankle_flex`` (y), ``*_subtalar`` (x). That is the layout of the
+    ``human44`` benchmark model less its toes, so the synthetic trials of
+    :mod:`jaxbio.identification.synthetic` run on it.
+
+    Markers: every joint centre (``*_SJC``, ``*_EJC``, ``*_WJC``, ``*_HJC``, ``*_KJC``,
+    ``*_AJC``), ``VERT``, ``*_MET3``, ``*_HEEL`` and ``*_TTIP``.
+
+    Args:
+        body_mass: body mass [kg].
+        stature: body height [m].
+        sex: "male" or "female" (de Leva's table).
+        lengths: measured de Leva segment lengths [m] by table name (values of
+            :data:`WHOLE_BODY_SEGMENTS`) replacing the stature-scaled means.
+        gravity: magnitude of gravitational acceleration [m/s^2] (along -z).
+
+    Returns:
+        The validated :class:`~jaxbio.skeleton.Skeleton` (float64).
+
+    Raises:
+        ValueError: a non-positive ``body_mass`` or ``stature``, an unknown ``sex`` or
+            length name.
+    """
+    if not (isinstance(body_mass, int | float) and body_mass > 0):
+        raise ValueError(f"`body_mass` must be a positive number [kg], got {body_mass!r}")
+    if not (isinstance(stature, int | float) and stature > 0):
+        raise ValueError(f"`stature` must be a positive number [m], got {stature!r}")
+    names = tuple(WHOLE_BODY_SEGMENTS.values())
+    lengths = dict(lengths or {})
+    bad = sorted(set(lengths) - set(names))
+    if bad:
+        raise ValueError(f"`lengths` has unknown segment(s) {bad}; expected among {list(names)}")
+    seg = anthropometry.segment_parameters(
+        float(body_mass), float(stature), sex, lengths, segments=names
+    )
+    seg = {
+        k: jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), v) for k, v in seg.items()
+    }
+    L = {k: float(v.length) for k, v in seg.items()}
+    H = float(stature)
+    up = np.array([0.0, 0.0, 1.0])
+
+    def vertical(name, proximal_on_top):
+        """(mass, com, inertia) of a vertical segment.
+
+        Its origin is at its lower end (``proximal_on_top``) or at its upper end (hanging).
+        """
+        p = seg[name]
+        c = up * (L[name] - float(p.com)) if proximal_on_top else -up * float(p.com)
+        return float(p.mass), c, np.diag(np.asarray(p.inertia, np.float64))
+
+    # foot: origin at the ankle, heel-to-toe line on the floor along +x
+    h_a = FOOT_MALLEOLUS_Z * H
+    Lf = L["foot"]
+    heel = np.array([-FOOT_MALLEOLUS_X * Lf, 0.0, -h_a])
+    toe = heel + np.array([Lf, 0.0, 0.0])
+    pf = seg["foot"]
+    I_sag, I_trans, I_long = np.asarray(pf.inertia, np.float64)
+    foot = (
+        float(pf.mass),
+        heel + np.array([float(pf.com), 0.0, 0.0]),
+        np.diag([I_long, I_trans, I_sag]),
+    )
+
+    parts = {
+        "pelvis": vertical("lower_trunk", True),
+        "abdomen": vertical("middle_trunk", True),
+        "thorax": vertical("upper_trunk", True),
+        "head": vertical("head_neck", True),
+    }
+    for sd in ("r", "l"):
+        parts[f"{sd}_upperarm"] = vertical("upper_arm", False)
+        parts[f"{sd}_forearm"] = vertical("forearm", False)
+        parts[f"{sd}_hand"] = vertical("hand", False)
+        parts[f"{sd}_thigh"] = vertical("thigh", False)
+        parts[f"{sd}_shank"] = vertical("shank", False)
+        parts[f"{sd}_foot"] = foot
+    k_mass = float(body_mass) / sum(v[0] for v in parts.values())
+    parts = {b: (k_mass * m, c, k_mass * J) for b, (m, c, J) in parts.items()}
+
+    ws, wh = 0.5 * SHOULDER_JOINT_WIDTH * H, 0.5 * HIP_JOINT_WIDTH * H
+    hip_height = h_a + L["shank"] + L["thigh"]
+    tree = [  # body, parent, position in the parent
+        ("pelvis", "", up * hip_height),
+        ("abdomen", "pelvis", up * L["lower_trunk"]),
+        ("thorax", "abdomen", up * L["middle_trunk"]),
+        ("head", "thorax", up * L["upper_trunk"]),
+    ]
+    ex, ey, ez = np.eye(3)
+
+    def three(base, names):
+        return [(f"{base}_{n}", a) for n, a in zip(names, (ey, ex, ez), strict=True)]
+
+    hinges = {
+        "abdomen": three("lumbar", ("flex", "bend", "rot")),
+        "thorax": three("thoracic", ("flex", "bend", "rot")),
+        "head": three("neck", ("flex", "bend", "rot")),
+    }
+    for sd, sign in (("r", -1.0), ("l", 1.0)):
+        tree += [
+            (f"{sd}_upperarm", "thorax", np.array([0.0, sign * ws, L["upper_trunk"]])),
+            (f"{sd}_forearm", f"{sd}_upperarm", -up * L["upper_arm"]),
+            (f"{sd}_hand", f"{sd}_forearm", -up * L["forearm"]),
+        ]
+        hinges[f"{sd}_upperarm"] = three(f"{sd}_shoulder", ("flex", "abd", "rot"))
+        hinges[f"{sd}_forearm"] = [(f"{sd}_elbow_flex", ey), (f"{sd}_pronation", ez)]
+        hinges[f"{sd}_hand"] = [(f"{sd}_wrist_flex", ex), (f"{sd}_wrist_dev", ey)]
+    for sd, sign in (("r", -1.0), ("l", 1.0)):
+        tree += [
+            (f"{sd}_thigh", "pelvis", np.array([0.0, sign * wh, 0.0])),
+            (f"{sd}_shank", f"{sd}_thigh", -up * L["thigh"]),
+            (f"{sd}_foot", f"{sd}_shank", -up * L["shank"]),
+        ]
+        hinges[f"{sd}_thigh"] = three(f"{sd}_hip", ("flex", "add", "rot"))
+        hinges[f"{sd}_shank"] = [(f"{sd}_knee_flex", ey)]
+        hinges[f"{sd}_foot"] = [(f"{sd}_ankle_flex", ey), (f"{sd}_subtalar", ex)]
+    bodies = tuple(b for b, _, _ in tree)
+    joints, joint_body = [Free("root")], [0]
+    for i, b in enumerate(bodies):
+        for name, axis in hinges.get(b, ()):
+            joints.append(Hinge(name, axis, np.zeros(3)))
+            joint_body.append(i)
+    markers = [("VERT", "head", up * L["head_neck"])]
+    for sd in ("r", "l"):
+        markers += [
+            (f"{sd}_SJC", f"{sd}_upperarm", np.zeros(3)),
+            (f"{sd}_EJC", f"{sd}_forearm", np.zeros(3)),
+            (f"{sd}_WJC", f"{sd}_hand", np.zeros(3)),
+            (f"{sd}_MET3", f"{sd}_hand", -up * L["hand"]),
+            (f"{sd}_HJC", f"{sd}_thigh", np.zeros(3)),
+            (f"{sd}_KJC", f"{sd}_shank", np.zeros(3)),
+            (f"{sd}_AJC", f"{sd}_foot", np.zeros(3)),
+            (f"{sd}_HEEL", f"{sd}_foot", heel),
+            (f"{sd}_TTIP", f"{sd}_foot", toe),
+        ]
+    markers.sort(key=lambda mk: bodies.index(mk[1]))  # body order, as MuJoCo keeps sites
+    skel = Skeleton(
+        body_names=bodies,
+        parent=tuple(-1 if p == "" else bodies.index(p) for _, p, _ in tree),
+        joints=tuple(joints),
+        joint_body=tuple(joint_body),
+        mass=np.array([parts[b][0] for b in bodies]),
+        com=np.stack([parts[b][1] for b in bodies]),
+        inertia=np.stack([parts[b][2] for b in bodies]),
+        body_pos=np.stack([pos for _, _, pos in tree]),
+        body_quat=np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (len(bodies), 1)),
+        marker_names=tuple(n for n, _, _ in markers),
+        marker_body=tuple(bodies.index(b) for _, b, _ in markers),
+        marker_pos=np.stack([p for _, _, p in markers]),
+        gravity=np.array([0.0, 0.0, -float(gravity)]),
+    )
+    return skel.validate()

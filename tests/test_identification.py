@@ -391,6 +391,45 @@ def test_unexcited_parameter_is_flagged(mini, recovery):
     assert "mass[r_shank]" not in sol.uncertainty.flagged
 
 
+def test_ml_force_standard_errors_are_the_propagated_covariance(mini, recovery):
+    # SE of each contact's ML force and of their sum: the per-trial covariance propagated
+    # through the force model by autodiff, an independent route to the explicit basis sums
+    _, trials = recovery
+    batch, pm, th0 = _dyn_setup(mini, trials, mass_sd=0.2, com_sd=0.02)
+    loss = L.Loss(
+        (
+            L.CoMTrajectory(1.0, 1e-3),
+            L.RootResidual(1.0, 2.0, 0.5),
+            L.Smoothness(1.0, 20.0),
+            L.Prior(1.0),
+        )
+    )
+    sol = fit(
+        pm, loss, batch, skeleton=mini, theta0=th0, max_steps=8, progress=False, fast_compile=True
+    )
+    unc = sol.uncertainty
+    assert unc.ml_se is not None and unc.ml_total_se is not None
+    for k in range(batch.ntrial):
+        tk = jax.tree_util.tree_map(lambda x, k=k: x[k], sol.theta["trial"])
+        vec, unravel = ravel_pytree(tk)
+        bk = jax.tree_util.tree_map(lambda x, k=k: x[k], batch)
+
+        def ml(v, bk=bk, unravel=unravel):
+            tr = jax.tree_util.tree_map(lambda x: x[None], unravel(v))
+            tp = jax.tree_util.tree_map(lambda x: x[0], pm.trial_params({"trial": tr}))
+            return L.total_forces(bk, tp)[..., batch.ml_axis]  # (T, C)
+
+        J = np.asarray(jax.jacfwd(ml)(vec))  # (T, C, n_t)
+        C = unc.trial_cov[k]
+        var_c = np.einsum("tci,ij,tcj->tc", J, C, J)
+        Js = J.sum(1)
+        var_sum = np.einsum("ti,ij,tj->t", Js, C, Js)
+        np.testing.assert_allclose(unc.ml_se[k], np.sqrt(var_c), rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(unc.ml_total_se[k], np.sqrt(var_sum), rtol=1e-8, atol=1e-10)
+        # two feet in permanent contact: the split is less certain than the total
+        assert np.all(unc.ml_total_se[k] < np.sqrt(var_c.sum(1)))
+
+
 def test_nan_gives_diverged_status(mini, recovery):
     _, trials = recovery
     bad = [dict(t) for t in trials]

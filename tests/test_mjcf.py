@@ -339,3 +339,50 @@ def test_myolegs_loads_and_reports_muscles(shared_data):
     assert len(rep["actuators"]) == m.nu > 0
     assert len(rep["equality constraints"]) == m.neq > 0
     assert len(skel.marker_names) == int((m.site_bodyid > 0).sum())
+
+
+# ---- export -------------------------------------------------------------------------------
+@pytest.mark.parametrize("which", ["plain", "template"])
+def test_to_mjcf_round_trips_and_mujoco_agrees(which, plain):
+    from jaxbio.io import to_mjcf
+    from jaxbio.templates import whole_body_model
+
+    skel = plain[1] if which == "plain" else whole_body_model(70.0, 1.7)
+    xml = to_mjcf(skel)
+    m = mujoco.MjModel.from_xml_string(xml)
+    back = jaxbio.load_mjcf(m, warn=False)
+    assert back.body_names == skel.body_names and back.marker_names == skel.marker_names
+    assert [j.name for j in back.joints] == [j.name for j in skel.joints]
+    for f in ("mass", "com", "inertia", "body_pos", "body_quat", "marker_pos", "gravity"):
+        np.testing.assert_allclose(getattr(back, f), getattr(skel, f), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(back.neutral_q(), skel.neutral_q(), atol=1e-15)
+    for seed in range(2):
+        q, qd, qdd = _random_state(m, seed)
+        ref = _mujoco_inverse(m, q, qd, qdd)
+        tau = jaxbio.inverse_dynamics(skel, q, qd, qdd).tau
+        np.testing.assert_allclose(tau, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+
+
+def test_to_mjcf_refuses_custom_joints(plain):
+    import equinox as eqx
+
+    from jaxbio.io import to_mjcf
+    from jaxbio.joints import CustomJoint
+
+    cj = CustomJoint("knee_custom", transform=lambda q, p: None, params=None, ncoord=1)
+    skel = plain[1]
+    k = [j.name for j in skel.joints].index("knee")
+    bad = eqx.tree_at(lambda s: s.joints, skel, skel.joints[:k] + (cj,) + skel.joints[k + 1 :])
+    with pytest.raises(NotImplementedError, match="joint 'knee_custom' is a CustomJoint"):
+        to_mjcf(bad)
+
+
+def test_unnamed_objects_get_unique_names():
+    xml = """<mujoco><worldbody>
+      <body name="b"><joint name="joint1" axis="0 1 0"/><geom size="0.1"/>
+        <body pos="0 0 -0.3"><joint axis="0 1 0"/><geom size="0.1"/></body></body>
+    </worldbody></mujoco>"""
+    skel = jaxbio.load_mjcf(xml)
+    names = [j.name for j in skel.joints]
+    assert names == ["joint1", "joint1_1"]
+    assert skel.body_names == ("b", "body2")

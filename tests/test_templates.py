@@ -209,3 +209,64 @@ def test_float32_model_keeps_its_dtype(skel):
     pitch, origin = templates.planar_forward_kinematics(s32, jnp.full(10, 0.1, jnp.float32))
     assert pitch.dtype == origin.dtype == jnp.float32
     assert math.isfinite(float(origin.sum()))
+
+
+# ---- 3D whole-body model ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def whole():
+    return templates.whole_body_model(M, H, "male")
+
+
+def test_whole_body_masses_are_de_leva_and_sum_to_the_body_mass(whole):
+    np.testing.assert_allclose(float(whole.mass.sum()), M, rtol=1e-14)
+    table = anthropometry.segment_table("male")
+    total = sum(
+        table[seg].mass_fraction * (2 if table[seg].bilateral else 1)
+        for seg in templates.WHOLE_BODY_SEGMENTS.values()
+    )
+    for i, b in enumerate(whole.body_names):
+        seg = templates.WHOLE_BODY_SEGMENTS[b.removeprefix("r_").removeprefix("l_")]
+        np.testing.assert_allclose(
+            float(whole.mass[i]), M * table[seg].mass_fraction / total, rtol=1e-12
+        )
+    assert whole.nq == 42 and whole.nv == 41
+
+
+def test_whole_body_stands_on_the_floor(whole):
+    q = whole.neutral_q()
+    pos = dict(zip(whole.marker_names, np.asarray(marker_positions(whole, q)), strict=True))
+    for sd in ("r", "l"):
+        for m in ("HEEL", "TTIP"):
+            assert abs(pos[f"{sd}_{m}"][2]) < 1e-12
+        np.testing.assert_allclose(pos[f"{sd}_AJC"][2], templates.FOOT_MALLEOLUS_Z * H)
+        # hip and shoulder joint centres at their documented widths
+        assert abs(pos[f"{sd}_HJC"][1]) == pytest.approx(0.5 * templates.HIP_JOINT_WIDTH * H)
+        assert abs(pos[f"{sd}_SJC"][1]) == pytest.approx(0.5 * templates.SHOULDER_JOINT_WIDTH * H)
+    # whole-body CoM of upright standing: 0.55-0.58 of stature for adults
+    _, com = center_of_mass(whole, q)
+    assert 0.55 < float(com[2]) / H < 0.58
+    assert abs(float(com[1])) < 1e-12
+
+
+def test_whole_body_matches_the_human44_benchmark_segments(whole, bench_models):
+    # the human44 benchmark model (an independent MJCF) carries de Leva's masses for 75 kg
+    import jaxbio
+
+    ref = jaxbio.load_mjcf(str(bench_models / "human44.xml"), warn=False)
+    for i, b in enumerate(whole.body_names):
+        m_ref = float(ref.mass[ref.body_index(b)])
+        if b.endswith("_foot"):  # human44 splits the foot into foot and toes
+            m_ref += float(ref.mass[ref.body_index(b.replace("foot", "toes"))])
+        np.testing.assert_allclose(float(whole.mass[i]), m_ref, rtol=2e-3, err_msg=b)
+    names = {j.name for j in whole.joints}
+    ref_names = {j.name for j in ref.joints if "mtp" not in j.name}
+    assert names == ref_names
+
+
+def test_whole_body_bad_inputs():
+    with pytest.raises(ValueError, match="`body_mass` must be a positive number"):
+        templates.whole_body_model(0.0, H)
+    with pytest.raises(ValueError, match="`stature` must be a positive number"):
+        templates.whole_body_model(M, -1.0)
+    with pytest.raises(ValueError, match="unknown segment"):
+        templates.whole_body_model(M, H, lengths={"tail": 0.3})

@@ -49,7 +49,11 @@ class Uncertainty:
         term_scale: per loss term, ``{"variance": s^2, "tau": tau, "n": rows}``.
         whitened_eig: eigenvalues of the prior-whitened posterior covariance (ascending).
         trial_cov: per-trial covariance of the per-trial parameters (B, n_t, n_t).
-        ml_se: SE of the estimated medial-lateral force (B, T, C) [N], or None.
+        ml_se: SE of the estimated medial-lateral force of each contact (B, T, C) [N], or None.
+        ml_total_se: SE of the estimated total medial-lateral force (the sum over contacts)
+            (B, T) [N], or None. In double support the split between the feet is poorly
+            determined while the total is not: this includes the contacts' covariance, which
+            the root sum of squares of ``ml_se`` does not.
         cov: covariance matrix of the quantities.
     """
 
@@ -64,6 +68,7 @@ class Uncertainty:
     whitened_eig: np.ndarray | None = None
     trial_cov: np.ndarray | None = None
     ml_se: np.ndarray | None = None
+    ml_total_se: np.ndarray | None = None
     cov: np.ndarray | None = None
 
     def table(self) -> list[dict]:
@@ -248,7 +253,7 @@ def gauss_newton(
                 f"combination {combo}: posterior SD {np.sqrt(weig[j]):.0%} of prior (not excited)"
             )
     trial_cov = None
-    ml_se = None
+    ml_se = ml_total_se = None
     if n_t:
         trial_cov = np.stack(
             [
@@ -271,13 +276,15 @@ def gauss_newton(
             basis = np.asarray(trials.basis)
             cont = np.asarray(trials.ml_weight)
             ml_se = np.zeros((B, trials.nframe, C))
+            ml_total_se = np.zeros((B, trials.nframe))
             for k in range(B):
-                for c in range(C):
-                    Ck = trial_cov[k][np.ix_(idx[c], idx[c])]
-                    ml_se[k, :, c] = (
-                        np.sqrt(np.clip(np.einsum("ti,ij,tj->t", basis[k], Ck, basis[k]), 0, None))
-                        * cont[k, :, c]
-                    )
+                # d force[t, c] / d coef[c, :] = cont[t, c] * basis[t, :]
+                G = cont[k][:, :, None] * basis[k][:, None, :]  # (T, C, K)
+                Ck = trial_cov[k][np.ix_(idx.ravel(), idx.ravel())].reshape(C, K, C, K)
+                var_c = np.einsum("tci,cicj,tcj->tc", G, Ck, G)
+                ml_se[k] = np.sqrt(np.clip(var_c, 0, None))
+                var_sum = np.einsum("tci,cidj,tdj->t", G, Ck, G)
+                ml_total_se[k] = np.sqrt(np.clip(var_sum, 0, None))
     return Uncertainty(
         names=names,
         value=value,
@@ -290,5 +297,6 @@ def gauss_newton(
         whitened_eig=weig,
         trial_cov=trial_cov,
         ml_se=ml_se,
+        ml_total_se=ml_total_se,
         cov=cov_p,
     )

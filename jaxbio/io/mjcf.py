@@ -57,9 +57,21 @@ def _compile(path_or_xml):
 
 
 def _names(m, objtype, n):
+    """Names of MuJoCo objects; unnamed ones get ``<kind><index>``, made unique if taken."""
     import mujoco
 
-    return [mujoco.mj_id2name(m, objtype, i) or f"{objtype.name[6:].lower()}{i}" for i in range(n)]
+    given = [mujoco.mj_id2name(m, objtype, i) for i in range(n)]
+    taken = {g for g in given if g}
+    out = []
+    for i, g in enumerate(given):
+        if not g:
+            g = base = f"{objtype.name[6:].lower()}{i}"
+            k = 1
+            while g in taken:
+                g, k = f"{base}_{k}", k + 1
+            taken.add(g)
+        out.append(g)
+    return out
 
 
 def import_report(m) -> MjcfReport:
@@ -237,3 +249,113 @@ def load_mjcf(path_or_xml, *, warn: bool = True) -> Skeleton:
         if rep.not_imported:
             warnings.warn(rep.summary(), UserWarning, stacklevel=2)
     return skel
+
+
+def to_mjcf(skel: Skeleton, *, model_name: str = "jaxbio", geoms: bool = True) -> str:
+    """An MJCF document of ``skel``, for MuJoCo / MJX simulation of the same rigid bodies.
+
+    The inverse of :func:`load_mjcf` for skeletons of Hinge, Slide, Ball and Free joints:
+    ``load_mjcf(to_mjcf(skel))`` gives back the bodies, joints (with their ``ref``), inertias,
+    frames, markers (as sites) and gravity, and MuJoCo's rigid-body dynamics of the written
+    model equal jaxbio's (MuJoCo lists sites body by body, so markers come back in that
+    order). Inertias are written in the body frame (``fullinertia``), so MuJoCo
+    re-diagonalises them. Contacts, actuators and muscles are not part of a Skeleton and are
+    not written.
+
+    Args:
+        skel: the skeleton (concrete arrays; any float dtype).
+        model_name: the ``<mujoco model=...>`` name.
+        geoms: add a non-colliding capsule from each body's origin to each child's, and a
+            sphere at its CoM, for viewing only (``contype = conaffinity = 0``, no mass).
+
+    Returns:
+        The MJCF text.
+
+    Raises:
+        NotImplementedError: a joint MuJoCo has no counterpart for (e.g. an OpenSim
+            ``CustomJoint``), naming the joint.
+    """
+    import xml.etree.ElementTree as ET
+
+    for j in skel.joints:
+        if not isinstance(j, Hinge | Slide | Ball | Free):
+            raise NotImplementedError(
+                f"joint '{j.name}' is a {type(j).__name__}; MJCF export supports Hinge, Slide, "
+                "Ball and Free joints"
+            )
+
+    def fmt(a) -> str:
+        return " ".join(f"{float(x):.17g}" for x in np.ravel(np.asarray(a, dtype=np.float64)))
+
+    root = ET.Element("mujoco", {"model": model_name})
+    ET.SubElement(root, "compiler", {"angle": "radian", "inertiafromgeom": "false"})
+    ET.SubElement(root, "option", {"gravity": fmt(skel.gravity)})
+    if geoms:
+        default = ET.SubElement(root, "default")
+        ET.SubElement(
+            default, "geom", {"contype": "0", "conaffinity": "0", "group": "1", "mass": "0"}
+        )
+    world = ET.SubElement(root, "worldbody")
+    elems = {}
+    for i, name in enumerate(skel.body_names):
+        parent = world if skel.parent[i] < 0 else elems[skel.parent[i]]
+        el = ET.SubElement(
+            parent,
+            "body",
+            {"name": name, "pos": fmt(skel.body_pos[i]), "quat": fmt(skel.body_quat[i])},
+        )
+        elems[i] = el
+        for j, b in zip(skel.joints, skel.joint_body, strict=True):
+            if b != i:
+                continue
+            if isinstance(j, Free):
+                ET.SubElement(el, "freejoint", {"name": j.name})
+            elif isinstance(j, Ball):
+                ET.SubElement(el, "joint", {"name": j.name, "type": "ball", "pos": fmt(j.anchor)})
+            else:
+                ET.SubElement(
+                    el,
+                    "joint",
+                    {
+                        "name": j.name,
+                        "type": "hinge" if isinstance(j, Hinge) else "slide",
+                        "axis": fmt(j.axis),
+                        "pos": fmt(j.anchor),
+                        "ref": fmt(j.ref),
+                    },
+                )
+        J = np.asarray(skel.inertia[i], dtype=np.float64)
+        if float(skel.mass[i]) == 0.0 and not J.any():
+            continue  # a massless body (e.g. a marker cluster welded to a segment)
+        ET.SubElement(
+            el,
+            "inertial",
+            {
+                "pos": fmt(skel.com[i]),
+                "mass": fmt(skel.mass[i]),
+                "fullinertia": fmt([J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]]),
+            },
+        )
+    if geoms:
+        for i in range(len(skel.body_names)):
+            m = float(skel.mass[i])
+            r = 0.02 + 0.03 * min(1.0, (m / 10.0) ** (1 / 3)) if m > 0 else 0.01
+            ET.SubElement(
+                elems[i], "geom", {"type": "sphere", "size": fmt(r), "pos": fmt(skel.com[i])}
+            )
+            p = skel.parent[i]
+            d = np.asarray(skel.body_pos[i], dtype=np.float64)
+            if p >= 0 and np.linalg.norm(d) > 1e-6:
+                ET.SubElement(
+                    elems[p],
+                    "geom",
+                    {"type": "capsule", "size": "0.015", "fromto": fmt(np.r_[np.zeros(3), d])},
+                )
+    for k, name in enumerate(skel.marker_names):
+        ET.SubElement(
+            elems[skel.marker_body[k]],
+            "site",
+            {"name": name, "pos": fmt(skel.marker_pos[k]), "size": "0.008"},
+        )
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode") + "\n"
