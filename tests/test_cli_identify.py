@@ -1,0 +1,103 @@
+"""`jaxbio identify` end to end on the built-in template model (no shared data needed)."""
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+import jaxbio
+from jaxbio.cli import main
+
+CONFIG = """
+precision = "float64"
+
+[model]
+source = "template"
+body_mass = 70.0
+stature = 1.70
+markers = "auto"
+contact_bodies = ["r_foot", "l_foot"]
+
+[synthetic]
+enabled = true
+seed = 1
+trials = ["sway"]
+rate = 100.0
+
+[kinematics]
+joint_centres = false
+
+[identify]
+estimate_ml = true
+
+[optimiser]
+name = "lm"
+steps = 4
+
+[output]
+plots = true
+"""
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("identify")
+    cfg = d / "tiny.toml"
+    cfg.write_text(CONFIG)
+    out = d / "out"
+    status = main(["identify", str(cfg), "--out", str(out), "-q"])
+    return status, cfg, out
+
+
+def test_identify_runs_and_writes_every_output(run):
+    status, cfg, out = run
+    assert status == 0
+    for name in (
+        "summary.json",
+        "parameters.toml",
+        "model.xml",
+        "loss.png",
+        "com_trajectory.png",
+        "ml_force.png",
+        "parameters.png",
+    ):
+        assert (out / name).stat().st_size > 0, name
+    assert cfg.read_text() == CONFIG  # the input is left as it was
+
+
+def test_identified_model_file_holds_the_estimates(run):
+    _, _, out = run
+    params = tomllib.loads((out / "parameters.toml").read_text())
+    skel = jaxbio.load_mjcf(str(out / "model.xml"), warn=False)
+    for i, b in enumerate(skel.body_names):
+        np.testing.assert_allclose(float(skel.mass[i]), params[b]["mass"], rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(skel.com[i]), params[b]["com"], atol=1e-9)
+    # total body mass is kept by the parameter map
+    np.testing.assert_allclose(float(skel.mass.sum()), 70.0, rtol=1e-9)
+
+
+def test_identify_summary_reports_improvement_and_calibrated_ml_force(run):
+    _, _, out = run
+    s = json.loads((out / "summary.json").read_text())
+    r = s["root_residual_rms"]
+    assert r["after"]["force_N"] < r["before"]["force_N"]
+    assert r["after"]["moment_Nm"] < r["before"]["moment_Nm"]
+    hist = s["segments"]["loss_history"]
+    assert hist[-1] < hist[0]
+    (ml,) = s["ml_force"]
+    assert ml["reference"] == "true_force"
+    assert ml["rms_pct_of_peak"] < 10.0
+    # the 2-SE band of the total ML force holds the truth, and it is not uselessly wide
+    assert ml["within_2se"] >= 0.9
+    assert ml["se_rms_N"] < 0.2 * ml["peak_N"]
+    assert s["truth_errors"]["targets"]["mass_coverage_2se"] >= 0.8
+
+
+def test_existing_output_is_not_overwritten_without_the_flag(run, capsys):
+    _, cfg, out = run
+    before = (out / "summary.json").read_bytes()
+    status = main(["identify", str(cfg), "--out", str(out), "-q"])
+    assert status != 0
+    assert "overwrite" in capsys.readouterr().err
+    assert (out / "summary.json").read_bytes() == before
