@@ -386,3 +386,26 @@ def test_unnamed_objects_get_unique_names():
     names = [j.name for j in skel.joints]
     assert names == ["joint1", "joint1_1"]
     assert skel.body_names == ("b", "body2")
+
+
+@pytest.mark.mjx
+def test_exported_model_simulates_in_mjx_with_jaxbio_torques():
+    # one model for inverse analysis and MJX forward simulation: jaxbio's inverse dynamics
+    # torques, applied in MJX, give back the accelerations they were computed from
+    mjx = pytest.importorskip("mujoco.mjx")
+    from jaxbio.io import to_mjcf
+    from jaxbio.templates import whole_body_model
+
+    skel = whole_body_model(70.0, 1.7)
+    m = mujoco.MjModel.from_xml_string(to_mjcf(skel))
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    mx = mjx.put_model(m)
+    fwd = jax.jit(
+        lambda q, qd, tau: (
+            mjx.forward(mx, mjx.make_data(mx).replace(qpos=q, qvel=qd, qfrc_applied=tau)).qacc
+        )
+    )
+    for seed in range(2):
+        q, qd, qdd = _random_state(m, seed)
+        tau = jaxbio.inverse_dynamics(skel, q, qd, qdd).tau
+        np.testing.assert_allclose(fwd(q, qd, tau), qdd, rtol=0, atol=1e-8 * np.abs(qdd).max())
