@@ -409,3 +409,44 @@ def test_exported_model_simulates_in_mjx_with_jaxbio_torques():
         q, qd, qdd = _random_state(m, seed)
         tau = jaxbio.inverse_dynamics(skel, q, qd, qdd).tau
         np.testing.assert_allclose(fwd(q, qd, tau), qdd, rtol=0, atol=1e-8 * np.abs(qdd).max())
+
+
+def _mjx_test_models():
+    try:
+        import mujoco.mjx as mjx_pkg
+    except ImportError:  # pragma: no cover - mujoco-mjx is a dependency
+        return []
+    from pathlib import Path
+
+    root = Path(mjx_pkg.__file__).parent / "test_data"
+    return sorted(root.rglob("*.xml"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", _mjx_test_models(), ids=lambda p: p.name)
+def test_models_of_mujoco_test_suite_match_mujoco(path):
+    # MJCF variety jaxbio was not written for: multi-body scenes, mesh inertias, mocap bodies,
+    # unnamed bodies, disabled gravity, tendons; tau and joint reactions against MuJoCo C
+    from mujoco_reference import mujoco_dynamics, pure_rigid_body, random_state, rel_err
+
+    m = mujoco.MjModel.from_xml_path(str(path))
+    if m.nbody < 2:
+        with pytest.raises(ValueError, match="no body besides the world body"):
+            jaxbio.load_mjcf(m)
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        skel = jaxbio.load_mjcf(m)
+    if np.any(np.asarray(m.tendon_armature) != 0):
+        # tendon armature adds inertia along the tendon in MuJoCo; reported, not imported
+        assert any("tendon armature" in k for k in import_report(m).not_imported)
+        return
+    pure_rigid_body(m)
+    idyn = jax.jit(lambda q, qd, qdd: jaxbio.inverse_dynamics(skel, q, qd, qdd))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        q, qd, qdd = random_state(m, rng)
+        ref = mujoco_dynamics(m, q, qd, qdd, want_mass_matrix=False)
+        res = idyn(q, qd, qdd)
+        for k in ("tau", "joint_force", "joint_moment"):
+            assert rel_err(getattr(res, k), ref[k]) < 1e-11, k
