@@ -378,6 +378,47 @@ def write_mjcf(source: Path, skel, dest: Path) -> None:
     _atomic_write(dest, ET.tostring(root, encoding="unicode"))
 
 
+def write_osim_inertia(source: Path, skel, dest: Path) -> list[str]:
+    """Copy OpenSim model ``source`` with the masses, CoMs and inertias of ``skel``.
+
+    Bodies are matched by name; their ``mass``, ``mass_center`` and ``inertia`` (about the CoM,
+    body frame: jaxbio keeps OpenSim's body axes, so the numbers carry over unchanged) are
+    replaced, in OpenSim 4 (``inertia``) or 3 (``inertia_xx`` ...) form, whichever the file
+    has. Joint frames are left as they are (identified joint centres are in
+    ``parameters.toml``).
+
+    Returns:
+        The names of the bodies written.
+    """
+    import xml.etree.ElementTree as ET
+
+    tree = ET.parse(source)
+    idx = {n: i for i, n in enumerate(skel.body_names)}
+    fmt = lambda a: " ".join(f"{float(x):.12g}" for x in np.ravel(a))  # noqa: E731
+    done = []
+    for b in tree.getroot().iter("Body"):
+        i = idx.get(b.get("name"))
+        if i is None:
+            continue
+        J = np.asarray(skel.inertia[i], dtype=np.float64)
+        six = [J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]]
+        values = {"mass": fmt([skel.mass[i]]), "mass_center": fmt(skel.com[i])}
+        legacy = b.find("inertia_xx") is not None
+        if legacy:
+            keys = ("inertia_xx", "inertia_yy", "inertia_zz", "inertia_xy", "inertia_xz")
+            values.update({k: fmt([v]) for k, v in zip((*keys, "inertia_yz"), six, strict=True)})
+        else:
+            values["inertia"] = fmt(six)
+        for tag, text in values.items():
+            node = b.find(tag)
+            if node is None:
+                node = ET.SubElement(b, tag)
+            node.text = text
+        done.append(b.get("name"))
+    _atomic_write(dest, ET.tostring(tree.getroot(), encoding="unicode"))
+    return done
+
+
 # ---- pipeline -----------------------------------------------------------------------------
 def _load_model(cfg, base_dir: Path):
     from .identification import synthetic as syn
@@ -1185,6 +1226,8 @@ def _write_outputs(cfg, out, model_path, dyn, pm, summary, trials, batch, before
     skel = dyn.skeleton
     if cfg["model"]["source"] == "mjcf":
         write_mjcf(model_path, skel, out / "model.xml")
+    elif cfg["model"]["source"] == "osim":
+        write_osim_inertia(model_path, skel, out / "model.osim")
     elif cfg["model"]["source"] == "template":
         from .io.mjcf import to_mjcf
 

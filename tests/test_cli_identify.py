@@ -101,3 +101,51 @@ def test_existing_output_is_not_overwritten_without_the_flag(run, capsys):
     assert status != 0
     assert "overwrite" in capsys.readouterr().err
     assert (out / "summary.json").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "rel",
+    [
+        "opensim_models_generic/Models/Gait2354_Simbody/gait2354_simbody.osim",
+        "opensim_models_generic/Models/Rajagopal/Rajagopal2016.osim",
+        "opensim_hamner2010_running/outputReference/subject02_scaled.osim",
+    ],
+)
+def test_identified_osim_carries_the_new_segment_parameters(rel, shared_data, tmp_path):
+    import equinox as eqx
+
+    from jaxbio.cli_identify import write_osim_inertia
+    from jaxbio.io import load_osim
+
+    src = shared_data / rel
+    skel = load_osim(src)
+    rng = np.random.default_rng(0)
+    k = 1.0 + 0.1 * rng.standard_normal(len(skel.body_names))
+    new = eqx.tree_at(
+        lambda s: (s.mass, s.com, s.inertia),
+        skel,
+        (
+            np.asarray(skel.mass) * k,
+            np.asarray(skel.com) + 0.01 * rng.standard_normal(np.shape(skel.com)),
+            np.asarray(skel.inertia) * k[:, None, None],
+        ),
+    )
+    before = src.read_bytes()
+    written = write_osim_inertia(src, new, tmp_path / "model.osim")
+    assert src.read_bytes() == before
+    assert len(written) == len(skel.body_names)
+    back = load_osim(tmp_path / "model.osim")
+    assert back.body_names == skel.body_names
+    for f in ("mass", "com", "inertia"):
+        np.testing.assert_allclose(getattr(back, f), getattr(new, f), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(back.body_pos, skel.body_pos, atol=1e-12)
+    try:  # OpenSim itself reads the written model and sees the new masses
+        import opensim
+    except ImportError:
+        return
+    model = opensim.Model(str(tmp_path / "model.osim"))
+    bodies = model.getBodySet()
+    for i in range(bodies.getSize()):
+        b = bodies.get(i)
+        j = skel.body_names.index(b.getName())
+        assert b.getMass() == pytest.approx(float(new.mass[j]), rel=1e-10)
