@@ -159,6 +159,21 @@ def _combine(parts):
     return m, c, J
 
 
+def _segments(body_mass, stature, sex, lengths, names):
+    """De Leva parameters (float64 numpy) and lengths of the segments ``names``."""
+    lengths = dict(lengths or {})
+    bad = sorted(set(lengths) - set(names))
+    if bad:
+        raise ValueError(f"`lengths` has unknown segment(s) {bad}; expected among {list(names)}")
+    seg = anthropometry.segment_parameters(
+        float(body_mass), float(stature), sex, lengths, segments=names
+    )
+    seg = {
+        k: jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), v) for k, v in seg.items()
+    }
+    return seg, {k: float(v.length) for k, v in seg.items()}
+
+
 def seated_sagittal_model(
     body_mass: float,
     stature: float,
@@ -214,17 +229,7 @@ def seated_sagittal_model(
         "shank",
         "foot",
     )
-    lengths = dict(lengths or {})
-    bad = sorted(set(lengths) - set(names))
-    if bad:
-        raise ValueError(f"`lengths` has unknown segment(s) {bad}; expected among {list(names)}")
-    seg = anthropometry.segment_parameters(
-        float(body_mass), float(stature), sex, lengths, segments=names
-    )
-    seg = {
-        k: jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), v) for k, v in seg.items()
-    }
-    L = {k: float(v.length) for k, v in seg.items()}
+    seg, L = _segments(body_mass, stature, sex, lengths, names)
     up, down = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])
 
     def scaled(parts, k):
@@ -805,17 +810,7 @@ def whole_body_model(
     if not (isinstance(stature, int | float) and stature > 0):
         raise ValueError(f"`stature` must be a positive number [m], got {stature!r}")
     names = tuple(WHOLE_BODY_SEGMENTS.values())
-    lengths = dict(lengths or {})
-    bad = sorted(set(lengths) - set(names))
-    if bad:
-        raise ValueError(f"`lengths` has unknown segment(s) {bad}; expected among {list(names)}")
-    seg = anthropometry.segment_parameters(
-        float(body_mass), float(stature), sex, lengths, segments=names
-    )
-    seg = {
-        k: jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), v) for k, v in seg.items()
-    }
-    L = {k: float(v.length) for k, v in seg.items()}
+    seg, L = _segments(body_mass, stature, sex, lengths, names)
     H = float(stature)
     up = np.array([0.0, 0.0, 1.0])
 

@@ -358,6 +358,17 @@ def test_noise_free_recovery(mini, recovery):
     )
 
 
+def _noisy_data_loss():
+    return L.Loss(
+        (
+            L.CoMTrajectory(1.0, 1e-3),
+            L.RootResidual(1.0, 2.0, 0.5),
+            L.Smoothness(1.0, 20.0),
+            L.Prior(1.0),
+        )
+    )
+
+
 def test_unexcited_parameter_is_flagged(mini, recovery):
     truth, trials = recovery
     # freeze the left knee: the left shank moves rigidly with the thigh, so how mass and CoM
@@ -374,14 +385,7 @@ def test_unexcited_parameter_is_flagged(mini, recovery):
         tr.update(q=q, qd=qd, qdd=qdd)
         locked.append(_consistent_trial_from(truth.skeleton, tr))
     batch, pm, th0 = _dyn_setup(mini, locked, mass_sd=0.2, com_sd=0.02)
-    loss = L.Loss(
-        (
-            L.CoMTrajectory(1.0, 1e-3),
-            L.RootResidual(1.0, 2.0, 0.5),
-            L.Smoothness(1.0, 20.0),
-            L.Prior(1.0),
-        )
-    )
+    loss = _noisy_data_loss()
     sol = fit(
         pm, loss, batch, skeleton=mini, theta0=th0, max_steps=40, progress=False, fast_compile=True
     )
@@ -396,14 +400,7 @@ def test_ml_force_standard_errors_are_the_propagated_covariance(mini, recovery):
     # through the force model by autodiff, an independent route to the explicit basis sums
     _, trials = recovery
     batch, pm, th0 = _dyn_setup(mini, trials, mass_sd=0.2, com_sd=0.02)
-    loss = L.Loss(
-        (
-            L.CoMTrajectory(1.0, 1e-3),
-            L.RootResidual(1.0, 2.0, 0.5),
-            L.Smoothness(1.0, 20.0),
-            L.Prior(1.0),
-        )
-    )
+    loss = _noisy_data_loss()
     sol = fit(
         pm, loss, batch, skeleton=mini, theta0=th0, max_steps=8, progress=False, fast_compile=True
     )
