@@ -21,7 +21,9 @@ What the IK tool does, following OpenSim's ``InverseKinematicsTool``:
 - output: a ``.mot`` in OpenSim's coordinate order with rotational coordinates in degrees
   (``inDegrees=yes``), and with ``report_errors`` the ``<name>_ik_marker_errors.sto`` table
   (total squared error, RMS and maximum marker error per frame, as OpenSim computes them:
-  the RMS divides by the number of markers in use, a missing one counting as zero error).
+  the RMS divides by the number of markers in use, a missing one counting as zero error),
+  and with ``report_marker_locations`` the ``<name>_ik_model_marker_locations.sto`` table
+  (each model marker in use at the solution, ``<marker>_tx/_ty/_tz`` in the ground frame).
 
 The solver converges to a step tolerance (``--tol``, 1e-6 rad or m by default), which is much
 tighter than what OpenSim's ``accuracy`` of 1e-4 or 1e-5 achieves; the minimised objective is
@@ -415,9 +417,28 @@ def run_ik_setup(
         )
         result.files.append(sd_file)
         say(f"wrote {sd_file}")
-    if st.report_marker_locations:
-        say("report_marker_locations is not written by jaxbio (model markers: use "
-            "jaxbio.kinematics.marker_positions)")  # fmt: skip
+    if st.report_marker_locations and res_dir is not None:
+        # OpenSim's table: the model's markers in use at the solution, ground frame [m]
+        import jax
+
+        from .io.opensim import world_to_osim
+        from .kinematics import marker_positions
+
+        pos = jax.jit(jax.vmap(lambda qq: marker_positions(skel, qq)))(jnp.asarray(q))
+        pos = np.asarray(world_to_osim(pos))[:, in_use]  # (T, n_in_use, 3)
+        names = [n for n, u in zip(skel.marker_names, in_use, strict=True) if u]
+        res_dir = Path(res_dir)
+        res_dir.mkdir(parents=True, exist_ok=True)
+        loc_file = res_dir / f"{st.name or 'ik'}_ik_model_marker_locations.sto"
+        write_sto(
+            loc_file,
+            prob["time"],
+            tuple(f"{n}_{a}" for n in names for a in ("tx", "ty", "tz")),
+            pos.reshape(pos.shape[0], -1),
+            name="Model Marker Locations from IK",
+        )
+        result.files.append(loc_file)
+        say(f"wrote {loc_file}")
     return result
 
 

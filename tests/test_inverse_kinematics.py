@@ -599,3 +599,54 @@ def test_well_fitting_trial_recovers_the_motion_where_opensim_default_accuracy_s
         assert 0.7 < to_truth[c] / predicted < 1.4, (c, to_truth[c], predicted)
     # OpenSim at its default accuracy: pronation stuck ~13 deg away from the optimum
     assert rms(q["os_default"], q["ours"])[list(names).index("pro_sup_r")] > 5.0
+
+
+def test_model_marker_locations_are_written_as_opensim_does(tmp_path):
+    # Setup_IK.xml asks for report_marker_locations: OpenSim's <name>_ik_model_marker_locations
+    # table (marker_tx/_ty/_tz in the ground frame); checked against OpenSim's own marker
+    # positions at the same coordinates when the opensim package is there
+    if not (HAMNER / "Setup_IK.xml").is_file():
+        pytest.skip("shared Hamner data not available")
+    from jaxbio.cli import main
+    from jaxbio.io.opensim_files import read_table, read_trc
+
+    text = (HAMNER / "Setup_IK.xml").read_text()
+    text = text.replace("<time_range>0.00000000       9.983</time_range>",
+                        "<time_range>0.5 0.6</time_range>")  # fmt: skip
+    setup = tmp_path / "Setup_IK.xml"
+    setup.write_text(text)
+    model = HAMNER / "outputReference" / "subject02_scaled.osim"
+    trc_file = HAMNER / "subject02_running.trc"
+    out = tmp_path / "ik.mot"
+    rc = main(["ik", "--setup", str(setup), "--model", str(model), "--markers", str(trc_file),
+               "--out", str(out), "-q"])  # fmt: skip
+    assert rc == 0
+    loc = read_table(tmp_path / "run_ik_model_marker_locations.sto")
+    errs = read_table(tmp_path / "run_ik_marker_errors.sto")
+    names = [lab[:-3] for lab in loc.labels[::3]]
+    assert loc.labels == tuple(f"{n}_{a}" for n in names for a in ("tx", "ty", "tz"))
+    assert len(names) == 37 and loc.nrow == errs.nrow == 7
+    # the model markers minus the measured ones give the per-frame RMS error of the table
+    trc = read_trc(trc_file)
+    rows = [int(np.argmin(np.abs(np.asarray(trc.time) - t))) for t in loc.time]
+    meas = np.stack(
+        [np.asarray(trc.markers)[rows, list(trc.marker_names).index(n)] for n in names], 1
+    )
+    model_xyz = np.asarray(loc.data).reshape(loc.nrow, -1, 3)
+    rms = np.sqrt(np.mean(np.sum((model_xyz - meas) ** 2, -1), 1))
+    np.testing.assert_allclose(rms, errs.column("marker_error_RMS"), rtol=1e-6)
+    osim = pytest.importorskip("opensim")
+    osim.Logger.setLevelString("error")
+    om = osim.Model(str(model))
+    state = om.initSystem()
+    mot = read_table(out)
+    coords = om.getCoordinateSet()
+    for k in (0, 6):
+        for j, lab in enumerate(mot.labels):
+            c = coords.get(lab)
+            v = mot.data[k, j]
+            c.setValue(state, np.radians(v) if c.getMotionType() == 1 else v, False)
+        om.realizePosition(state)
+        for i, n in enumerate(names):
+            p = om.getMarkerSet().get(n).getLocationInGround(state)
+            np.testing.assert_allclose(model_xyz[k, i], [p.get(0), p.get(1), p.get(2)], atol=2e-6)
