@@ -16,7 +16,7 @@ cat "$out/gpu.txt"
 timeout "${T_IDENT:-50}" python3 benchmarks/identification.py --model "$BENCH/human44.xml" \
     --trials ${IDENT_TRIALS:-64} --frames ${IDENT_FRAMES:-1000} --dtype float32 --step adam --steps 20 --repeat 2 2>&1 | tee "$out/identification.txt"
 timeout "${T_ID:-50}" python3 benchmarks/inverse_dynamics.py --bench "$BENCH" --models human44 \
-    --dtypes float32 --batches ${ID_BATCHES:-10000 1000000} --mjx-batches ${MJX_BATCHES:-10000} --repeats 3 \
+    --dtypes float32 --batches ${ID_BATCHES:-10000 1000000} --mjx-batches ${MJX_BATCHES:-10000} --repeats 3 --tau-only \
     --json-out "$out/id_gpu.json" 2>&1 | tee "$out/inverse_dynamics.txt"
 timeout "${T_IK:-30}" python3 benchmarks/inverse_kinematics.py --data "$HAMNER" \
     --sizes ${IK_SIZES:-10000 100000} --dtype float32 --repeats 1 --no-opensim --no-trial 2>&1 \

@@ -79,6 +79,14 @@ def worker(args):
             )
         )
 
+        # generalised forces only: what mj_inverse and mjx.inverse return (XLA then drops the
+        # joint reactions, which the full result also writes out)
+        f_unrolled_tau = jax.jit(
+            jax.vmap(
+                lambda q, qd, qdd: jaxbio.inverse_dynamics(skel, q, qd, qdd, method="unrolled").tau
+            )
+        )
+
         def tau_sum(q, qd, qdd, method):
             return jaxbio.inverse_dynamics(skel, q, qd, qdd, method=method).tau.sum()
 
@@ -105,6 +113,8 @@ def worker(args):
             if args.fast_compile:
                 engines.append(("jaxbio-O0", f))
                 engines.append(("jaxbio-unrolled-O0", f_unrolled))
+            if args.tau_only:
+                engines.append(("jaxbio-unrolled-tau", f_unrolled_tau))
             if args.classic:
                 engines.append(("jaxbio-classic", f))
                 engines.append(("jaxbio-unrolled-classic", f_unrolled))
@@ -200,6 +210,12 @@ def main():
         "fusion emitters; CPU only)",
     )
     ap.add_argument(
+        "--tau-only",
+        action="store_true",
+        help="also time the unrolled engine returning tau only (like mj_inverse / mjx.inverse; "
+        "the default rows also write the joint reactions)",
+    )
+    ap.add_argument(
         "--grad",
         action="store_true",
         help="also time jax.grad of sum(tau) with respect to q (level engine)",
@@ -247,7 +263,7 @@ def main():
         ]
         cmd += ["--skip-mjx"] * args.skip_mjx + ["--skip-c"] * args.skip_c
         cmd += ["--fast-compile"] * args.fast_compile + ["--grad"] * args.grad
-        cmd += ["--classic"] * args.classic
+        cmd += ["--classic"] * args.classic + ["--tau-only"] * args.tau_only
         cmd += ["--grad-unrolled"] * args.grad_unrolled
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
