@@ -132,7 +132,6 @@ def import_report(m) -> MjcfReport:
 
 
 def _refuse_unsupported(m):
-
     if getattr(m, "nflex", 0):
         raise NotImplementedError("MJCF element <flex> (deformable bodies) is not supported")
     if m.nbody < 2:
