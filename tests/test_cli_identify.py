@@ -103,21 +103,13 @@ def test_existing_output_is_not_overwritten_without_the_flag(run, capsys):
     assert (out / "summary.json").read_bytes() == before
 
 
-@pytest.mark.parametrize(
-    "rel",
-    [
-        "opensim_models_generic/Models/Gait2354_Simbody/gait2354_simbody.osim",
-        "opensim_models_generic/Models/Rajagopal/Rajagopal2016.osim",
-        "opensim_hamner2010_running/outputReference/subject02_scaled.osim",
-    ],
-)
-def test_identified_osim_carries_the_new_segment_parameters(rel, shared_data, tmp_path):
+def _check_osim_write(src, tmp_path):
+    """New masses/CoMs/inertias written into a copy of ``src`` are what jaxbio reads back."""
     import equinox as eqx
 
     from jaxbio.cli_identify import write_osim_inertia
     from jaxbio.io import load_osim
 
-    src = shared_data / rel
     skel = load_osim(src)
     rng = np.random.default_rng(0)
     k = 1.0 + 0.1 * rng.standard_normal(len(skel.body_names))
@@ -139,6 +131,29 @@ def test_identified_osim_carries_the_new_segment_parameters(rel, shared_data, tm
     for f in ("mass", "com", "inertia"):
         np.testing.assert_allclose(getattr(back, f), getattr(new, f), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(back.body_pos, skel.body_pos, atol=1e-12)
+    return skel, new
+
+
+def test_identified_osim_keeps_the_opensim3_form(tmp_path):
+    from test_opensim_model import _LEGACY
+
+    src = tmp_path / "legacy.osim"
+    src.write_text(_LEGACY)
+    _check_osim_write(src, tmp_path)
+    text = (tmp_path / "model.osim").read_text()
+    assert "<inertia_xx>" in text and "<inertia>" not in text
+
+
+@pytest.mark.parametrize(
+    "rel",
+    [
+        "opensim_models_generic/Models/Gait2354_Simbody/gait2354_simbody.osim",
+        "opensim_models_generic/Models/Rajagopal/Rajagopal2016.osim",
+        "opensim_hamner2010_running/outputReference/subject02_scaled.osim",
+    ],
+)
+def test_identified_osim_carries_the_new_segment_parameters(rel, shared_data, tmp_path):
+    skel, new = _check_osim_write(shared_data / rel, tmp_path)
     try:  # OpenSim itself reads the written model and sees the new masses
         import opensim
     except ImportError:
