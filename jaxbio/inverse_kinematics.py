@@ -800,7 +800,14 @@ def _run(skel, st, frames: _Frame, cw, lo, hi, table, tol, warm, carry, expand):
 
     A candidate frame (one of several starts of the same first frame) replaces the carry only
     if its cost is lower than the carry's, so the next frame starts from the best candidate.
+    Every product of the solver runs at full float32 precision also on GPUs, where XLA's
+    default would take TF32 (a 10-bit mantissa) for the normal equations.
     """
+    with jax.default_matmul_precision("highest"):
+        return _run_body(skel, st, frames, cw, lo, hi, table, tol, warm, carry, expand)
+
+
+def _run_body(skel, st, frames, cw, lo, hi, table, tol, warm, carry, expand):
     if warm:
 
         def step(carry, fr):
@@ -1098,6 +1105,11 @@ def coordinate_uncertainty(
 
 @eqx.filter_jit
 def _uncertainty(skel, st, q, targets, w, cw, noise, expand):
+    with jax.default_matmul_precision("highest"):  # no TF32 on GPUs (see _run)
+        return _uncertainty_body(skel, st, q, targets, w, cw, noise, expand)
+
+
+def _uncertainty_body(skel, st, q, targets, w, cw, noise, expand):
     nfree = len(st.free_v)
     free_v = np.asarray(st.free_v, dtype=np.int32)
     dtype = q.dtype

@@ -650,3 +650,33 @@ def test_model_marker_locations_are_written_as_opensim_does(tmp_path):
         for i, n in enumerate(names):
             p = om.getMarkerSet().get(n).getLocationInGround(state)
             np.testing.assert_allclose(model_xyz[k, i], [p.get(0), p.get(1), p.get(2)], atol=2e-6)
+
+
+def test_solver_products_ask_for_full_precision(monkeypatch):
+    # on GPUs XLA's default precision for float32 products is TF32 (10-bit mantissa): the
+    # solver and the uncertainty are traced under "highest" (checked here while tracing)
+    import jaxbio.inverse_kinematics as ik_mod
+
+    seen = []
+
+    def spy(name):
+        orig = getattr(ik_mod, name)
+
+        def wrapped(*a, **k):
+            seen.append((name, jax.config.jax_default_matmul_precision))
+            return orig(*a, **k)
+
+        monkeypatch.setattr(ik_mod, name, wrapped)
+
+    spy("_solve")
+    spy("_uncertainty_body")
+    skel = leg().astype(jnp.float32)
+    q_true = random_q3d(np.random.default_rng(10), 5, smooth=True)
+    targets = np.asarray(synth(leg(), q_true), np.float32)
+    w = np.ones(12, np.float32)
+    # frame counts and block sizes no other test uses, so that both programs are traced anew
+    res = ik_mod.inverse_kinematics(skel, targets, w, chunk_size=5)
+    ik_mod.coordinate_uncertainty(skel, res.q, targets, w)
+    names = {n for n, _ in seen}
+    assert names == {"_solve", "_uncertainty_body"}
+    assert all(p == "highest" for _, p in seen), seen
