@@ -652,3 +652,23 @@ def test_mass_transfer_across_a_joint_is_invisible_to_linear_momentum(mini):
     # mass changes it by ~0.2 N m in this motion, against moments of ~100 N m
     dn = np.max(np.abs(np.asarray(r1[:, 3:] - r0[:, 3:])))
     assert 0.05 < dn < 0.01 * np.max(np.abs(np.asarray(r0[:, 3:])))
+
+
+def test_identification_programs_are_traced_at_full_precision():
+    # every program jitted through identification.fit.jit (loss, LM step, Jacobians) is
+    # traced with full-precision products: no TF32 for float32 on GPUs
+    from jaxbio.identification.fit import jit as fit_jit
+
+    seen = []
+
+    def f(x):
+        seen.append(jax.config.jax_default_matmul_precision)
+        return x @ x
+
+    for fast in (False, True):
+        seen.clear()
+        fit_jit(f, fast_compile=fast)(jnp.ones((2, 2)))
+        assert seen == ["highest"]
+    eqn = jax.make_jaxpr(fit_jit(f))(jnp.ones((2, 2))).jaxpr.eqns[0]
+    inner = eqn.params["jaxpr"].jaxpr.eqns[0]
+    assert inner.params["precision"] == (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)

@@ -20,6 +20,7 @@ values (status ``"diverged"``: the last finite iterate is kept, NaN is never ret
 estimate), writes checkpoints atomically and resumes from them.
 """
 
+import functools
 import os
 import sys
 import tempfile
@@ -45,11 +46,25 @@ RESULTS = ("converged", "max_steps", "diverged")
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
+def _full_precision(fun):
+    """``fun`` traced with full-precision products (no TF32 for float32 on GPUs)."""
+
+    @functools.wraps(fun)
+    def inner(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fun(*args, **kwargs)
+
+    return inner
+
+
 def jit(fun, *, fast_compile: bool = False, static_argnums=()):
     """``jax.jit`` of ``fun``, optionally compiled with :data:`FAST_COMPILE`.
 
-    Falls back to XLA's defaults where an option is unknown to this XLA build.
+    Every product is traced at full precision: on GPUs XLA's default for float32 is TF32
+    (a 10-bit mantissa), which would cost segment CoMs ~1e-3 of their size. Falls back to
+    XLA's defaults where a compiler option is unknown to this XLA build.
     """
+    fun = _full_precision(fun)
     if not fast_compile:
         return jax.jit(fun, static_argnums=static_argnums)
     fast = jax.jit(fun, static_argnums=static_argnums, compiler_options=FAST_COMPILE)
