@@ -389,34 +389,34 @@ def run_ik_setup(
         write_mot(out_file, table.time, table.labels, table.data, in_degrees=True)
         result.files.append(out_file)
         say(f"wrote {out_file}")
+
+    def table_out(suffix, time_, labels_, data, title, in_degrees=False):
+        path = Path(res_dir) / f"{st.name or 'ik'}_ik_{suffix}.sto"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_sto(path, time_, labels_, data, name=title, in_degrees=in_degrees)
+        result.files.append(path)
+        say(f"wrote {path}")
+
     if st.report_errors and res_dir is not None:
-        res_dir = Path(res_dir)
-        res_dir.mkdir(parents=True, exist_ok=True)
-        err_file = res_dir / f"{st.name or 'ik'}_ik_marker_errors.sto"
-        write_sto(
-            err_file,
+        table_out(
+            "marker_errors",
             prob["time"],
             ("total_squared_error", "marker_error_RMS", "marker_error_max"),
             np.column_stack([total, rms, mx]),
-            name="Model Marker Errors from IK",
+            "Model Marker Errors from IK",
         )
-        result.files.append(err_file)
-        say(f"wrote {err_file}")
         sd_table = coordinates_to_degrees(
             Table(labels=labels, data=sd[:, order], time=prob["time"]),
             {c.name: c.motion_type for c in info.coordinates},
         )
-        sd_file = res_dir / f"{st.name or 'ik'}_ik_coordinate_sd.sto"
-        write_sto(
-            sd_file,
+        table_out(
+            "coordinate_sd",
             sd_table.time,
             sd_table.labels,
             sd_table.data,
-            name=f"Coordinate standard deviation for {marker_noise * 1e3:g} mm marker noise",
+            f"Coordinate standard deviation for {marker_noise * 1e3:g} mm marker noise",
             in_degrees=True,
         )
-        result.files.append(sd_file)
-        say(f"wrote {sd_file}")
     if st.report_marker_locations and res_dir is not None:
         # OpenSim's table: the model's markers in use at the solution, ground frame [m]
         import jax
@@ -427,18 +427,13 @@ def run_ik_setup(
         pos = jax.jit(jax.vmap(lambda qq: marker_positions(skel, qq)))(jnp.asarray(q))
         pos = np.asarray(world_to_osim(pos))[:, in_use]  # (T, n_in_use, 3)
         names = [n for n, u in zip(skel.marker_names, in_use, strict=True) if u]
-        res_dir = Path(res_dir)
-        res_dir.mkdir(parents=True, exist_ok=True)
-        loc_file = res_dir / f"{st.name or 'ik'}_ik_model_marker_locations.sto"
-        write_sto(
-            loc_file,
+        table_out(
+            "model_marker_locations",
             prob["time"],
             tuple(f"{n}_{a}" for n in names for a in ("tx", "ty", "tz")),
             pos.reshape(pos.shape[0], -1),
-            name="Model Marker Locations from IK",
+            "Model Marker Locations from IK",
         )
-        result.files.append(loc_file)
-        say(f"wrote {loc_file}")
     return result
 
 
