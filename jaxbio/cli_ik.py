@@ -419,13 +419,9 @@ def run_ik_setup(
         )
     if st.report_marker_locations and res_dir is not None:
         # OpenSim's table: the model's markers in use at the solution, ground frame [m]
-        import jax
-
         from .io.opensim import world_to_osim
-        from .kinematics import marker_positions
 
-        pos = jax.jit(jax.vmap(lambda qq: marker_positions(skel, qq)))(jnp.asarray(q))
-        pos = np.asarray(world_to_osim(pos))[:, in_use]  # (T, n_in_use, 3)
+        pos = np.asarray(world_to_osim(res.marker_positions))[:, in_use]  # (T, n_in_use, 3)
         names = [n for n, u in zip(skel.marker_names, in_use, strict=True) if u]
         table_out(
             "model_marker_locations",

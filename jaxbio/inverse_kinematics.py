@@ -118,6 +118,8 @@ class IKResult(eqx.Module):
             deviation [rad or m] for independent marker noise of ``marker_noise`` per axis,
             to first order at the solution (:func:`coordinate_uncertainty`), (nframe, nv) in
             the speeds' layout; 0 for locked coordinates, ``inf`` where not determined.
+        marker_positions: the model's markers at the solution [m], world frame,
+            (nframe, nmarker, 3).
     """
 
     q: Float[Array, "nframe nq"]
@@ -128,6 +130,7 @@ class IKResult(eqx.Module):
     converged: Bool[Array, " nframe"]
     iterations: Int[Array, " nframe"]
     coordinate_sd: Float[Array, "nframe nv"]
+    marker_positions: Float[Array, "nframe nmarker 3"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -829,7 +832,7 @@ def _run_body(skel, st, frames, cw, lo, hi, table, tol, warm, carry, expand):
             frames
         )
     d, rms, mx = jax.vmap(_errors)(x, frames.targets, frames.weights)
-    res = IKResult(out.q, rms, mx, d, out.cost, out.converged, out.iterations, out.sd)
+    res = IKResult(out.q, rms, mx, d, out.cost, out.converged, out.iterations, out.sd, x)
     return res, carry
 
 
