@@ -14,6 +14,17 @@ FAST_COMPILE_CANDIDATES = (
 )
 
 
+def full_precision():
+    """Context in which traced products (``dot``, ``einsum``, ``@``) ask for full precision.
+
+    On GPUs XLA's default for float32 products is TF32 (a 10-bit mantissa), ~1e-3 relative:
+    enough to move segment CoMs by a millimetre or an IK solution off its normal equations.
+    The core engine never forms such products; the IK solver and the identification do and
+    are traced inside this context. No effect on CPUs or in float64.
+    """
+    return jax.default_matmul_precision("highest")
+
+
 @functools.cache
 def fast_compile_options() -> dict:
     """XLA CPU options that make compilation several times cheaper.

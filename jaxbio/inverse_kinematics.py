@@ -45,7 +45,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import spatial as sp
-from ._xla import classic_emitter_options, filter_jit_with_options
+from ._xla import classic_emitter_options, filter_jit_with_options, full_precision
 from .kinematics import forward_kinematics, marker_velocity_jacobian_and_positions
 from .skeleton import Skeleton
 
@@ -803,10 +803,9 @@ def _run(skel, st, frames: _Frame, cw, lo, hi, table, tol, warm, carry, expand):
 
     A candidate frame (one of several starts of the same first frame) replaces the carry only
     if its cost is lower than the carry's, so the next frame starts from the best candidate.
-    Every product of the solver runs at full float32 precision also on GPUs, where XLA's
-    default would take TF32 (a 10-bit mantissa) for the normal equations.
+    Traced at full precision (:func:`jaxbio._xla.full_precision`: no TF32 on GPUs).
     """
-    with jax.default_matmul_precision("highest"):
+    with full_precision():
         return _run_body(skel, st, frames, cw, lo, hi, table, tol, warm, carry, expand)
 
 
@@ -1108,7 +1107,7 @@ def coordinate_uncertainty(
 
 @eqx.filter_jit
 def _uncertainty(skel, st, q, targets, w, cw, noise, expand):
-    with jax.default_matmul_precision("highest"):  # no TF32 on GPUs (see _run)
+    with full_precision():  # no TF32 on GPUs
         return _uncertainty_body(skel, st, q, targets, w, cw, noise, expand)
 
 

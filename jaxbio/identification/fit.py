@@ -35,6 +35,7 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
+from .._xla import full_precision
 from ..skeleton import Skeleton
 from .losses import Loss, TrialBatch
 from .params import ParamMap, TrialParams
@@ -47,11 +48,11 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def _full_precision(fun):
-    """``fun`` traced with full-precision products (no TF32 for float32 on GPUs)."""
+    """``fun`` traced inside :func:`jaxbio._xla.full_precision` (no TF32 on GPUs)."""
 
     @functools.wraps(fun)
     def inner(*args, **kwargs):
-        with jax.default_matmul_precision("highest"):
+        with full_precision():
             return fun(*args, **kwargs)
 
     return inner
@@ -60,9 +61,8 @@ def _full_precision(fun):
 def jit(fun, *, fast_compile: bool = False, static_argnums=()):
     """``jax.jit`` of ``fun``, optionally compiled with :data:`FAST_COMPILE`.
 
-    Every product is traced at full precision: on GPUs XLA's default for float32 is TF32
-    (a 10-bit mantissa), which would cost segment CoMs ~1e-3 of their size. Falls back to
-    XLA's defaults where a compiler option is unknown to this XLA build.
+    Every product is traced at full precision (:func:`jaxbio._xla.full_precision`). Falls
+    back to XLA's defaults where a compiler option is unknown to this XLA build.
     """
     fun = _full_precision(fun)
     if not fast_compile:

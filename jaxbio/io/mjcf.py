@@ -119,14 +119,13 @@ def import_report(m) -> MjcfReport:
         skipped["sites on the world body (not markers of the skeleton)"] = world_sites
     if fluid:
         skipped["fluid forces (option density/viscosity/wind)"] = fluid
+    bn = _names(m, T.mjOBJ_BODY, m.nbody)
     mocap = np.nonzero(np.asarray(m.body_mocapid) >= 0)[0]
     if mocap.size:
-        bn = _names(m, T.mjOBJ_BODY, m.nbody)
         skipped["mocap motion (mocap bodies imported fixed at their model pose)"] = [
             bn[i] for i in mocap
         ]
     if np.any(np.asarray(m.body_gravcomp) != 0):
-        bn = _names(m, T.mjOBJ_BODY, m.nbody)
         skipped["gravity compensation"] = [bn[i] for i in np.nonzero(m.body_gravcomp)[0]]
     return rep
 
