@@ -544,9 +544,11 @@ def eqx_is_float(x):
 def test_synthetic_trials_are_consistent(mini):
     rng = np.random.default_rng(7)
     truth = S.perturb(mini, rng)
-    des = [S.design("cmj", mini, rng), S.design("sway", mini, rng)]
+    kinds = ("cmj", "sway", "trampoline")
+    des = [S.design(k, mini, rng) for k in kinds]
     trials = S.simulate(truth.skeleton, des, rate=100.0)
     sk = truth.skeleton
+    assert trials[2]["contact"].sum() == 0  # the trampoline trial is all flight
     for tr in trials:
         mo = jax.vmap(lambda a, b, c: L.body_motion(sk, a, b, c))(tr["q"], tr["qd"], tr["qdd"])
         r = jax.vmap(lambda m, f, c, mm: L.momentum_residual(sk, m, f, c, mm))(

@@ -1,6 +1,7 @@
 """Synthetic 3D trials with known truth for identification.
 
-Jumps, squats, arm swings, a somersault-like rotation, gait-like support and lateral sway.
+Jumps, squats, arm swings, a somersault-like rotation, gait-like support, lateral sway and a
+trampoline flight.
 
 How a trial is made consistent:
 
@@ -411,7 +412,8 @@ def design(
     airborne), ``"gait"`` (alternating single and double support on planted feet), ``"sway"``
     (side-to-side weight shifts), ``"trunk"`` (trunk and neck flexion, bending and rotation
     over a slow bow: a calibration movement for the trunk and head segments), ``"stand"``
-    (random motion while standing).
+    (random motion while standing), ``"trampoline"`` (the 1.3 s flight of a trampoline bounce:
+    no contact, vigorous pike, tuck, arm circles and trunk twists).
     Timings and amplitudes are randomised by ``rng``; ``amp`` [rad] scales the random joint
     motion added everywhere (excitation), ``fmax`` [Hz] is its highest frequency.
     """
@@ -652,8 +654,60 @@ def design(
             kd=(15.0, 20.0, 40.0),
             foot_offset=feet,
         )
+    if kind == "trampoline":
+        # the flight phase of a trampoline bounce (about 2 m high): no ground contact at all,
+        # so the CoM is ballistic and the angular momentum about it is conserved whatever the
+        # limbs do; the athlete pikes, tucks, swings the arms and twists the trunk. Such motion
+        # needs no support, so it can be vigorous without asking the floor for inhuman forces,
+        # and it separates the segment masses through the angular momentum balance alone
+        T_f = 1.3 * s
+        dur = T_f
+        t = np.arange(0.0, dur + 1e-9, 0.01)
+        J = _Joints(skel, t.size)
+        z0 = za + Lt + Ls + 0.3
+        vz = 0.5 * g * T_f
+        pos = np.stack([0.15 * t, 0.0 * t, z0 + vz * t - 0.5 * g * t * t], 1)
+        rate = rng.uniform(2.5, 3.5)  # initial somersault rate [rad/s]
+        spin = rng.uniform(-0.8, 0.8)  # initial twist rate [rad/s]
+        euler = np.stack([0.0 * t, rate * t, spin * t], 1)
+        u = t / dur
+        # pike early, open, tuck late (hips flex negative, knees flex positive)
+        hip = keyframes(u, [0.0, 0.2, 0.35, 0.55, 0.75, 1.0], [0.0, -1.5, -0.3, -0.2, -2.0, -0.4])
+        knee = keyframes(u, [0.0, 0.2, 0.35, 0.55, 0.75, 1.0], [0.1, 0.1, 0.4, 0.2, 2.0, 0.3])
+        f = rng.uniform(1.1, 1.5)
+        for sd, sg in (("r", 1.0), ("l", -1.0)):
+            ph = 0.0 if sd == "r" else rng.uniform(0.5, 1.5)
+            J.set(f"{sd}_hip_flex", hip + 0.3 * np.sin(2 * np.pi * 1.7 * f * t + ph))
+            J.set(f"{sd}_knee_flex", np.maximum(knee + 0.3 * np.sin(2 * np.pi * 2.1 * f * t), 0))
+            J.set(f"{sd}_hip_add", -sg * 0.3 * (1 - np.cos(2 * np.pi * 0.9 * f * t + ph)))
+            J.set(f"{sd}_hip_rot", 0.3 * np.sin(2 * np.pi * 1.3 * f * t + ph))
+            J.set(f"{sd}_ankle_flex", 0.4 * np.sin(2 * np.pi * 1.9 * f * t + ph))
+            # arm circles, opposite phase on the two sides (a twisting action)
+            J.set(f"{sd}_shoulder_flex", -1.2 + 1.4 * np.sin(2 * np.pi * f * t + sg))
+            J.set(f"{sd}_shoulder_abd", -sg * (0.8 + 0.6 * np.cos(2 * np.pi * 1.4 * f * t + ph)))
+            J.set(f"{sd}_shoulder_rot", 0.5 * np.sin(2 * np.pi * 1.6 * f * t + ph))
+            J.set(f"{sd}_elbow_flex", -0.9 - 0.7 * np.sin(2 * np.pi * 1.8 * f * t + ph))
+        for name, a, fr, p0 in (
+            ("lumbar_flex", 0.35, 1.2, 0.0),
+            ("thoracic_flex", 0.25, 1.9, 0.7),
+            ("lumbar_bend", 0.25, 1.05, 1.3),
+            ("thoracic_bend", 0.2, 2.2, 2.1),
+            ("lumbar_rot", 0.35, 1.45, 0.4),
+            ("thoracic_rot", 0.25, 2.4, 2.6),
+            ("neck_flex", 0.4, 2.3, 0.9),
+            ("neck_bend", 0.3, 1.7, 1.7),
+            ("neck_rot", 0.5, 1.35, 0.2),
+        ):
+            J.set(name, a * np.sin(2 * np.pi * fr * f * t + p0))
+        _extras(J, rng, t, amp, legs=True, fmax=fmax)
+        # begins and ends at rest relative to the body: the designed motion is tapered in
+        # over the first and out over the last 0.1 s
+        taper = smoothstep(t / 0.1) * smoothstep((dur - t) / 0.1)
+        J.q *= taper[:, None]
+        return TrialDesign(kind, dur, t, pos, euler, J.q, [[], []], foot_offset=feet)
     raise ValueError(
-        f"`kind` must be one of cmj, squat, arm_swing, somersault, gait, sway, stand; got {kind!r}"
+        "`kind` must be one of cmj, squat, arm_swing, somersault, gait, sway, trunk, stand, "
+        f"trampoline; got {kind!r}"
     )
 
 
