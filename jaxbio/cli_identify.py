@@ -132,6 +132,14 @@ SCHEMA = Table(
                     "split the range into trials of this length [s] (0: one)",
                     minimum=0.0,
                 ),
+                "unmeasured_support": _opt(
+                    str,
+                    "drop",
+                    "frames where the kinematics need more vertical support than the loads "
+                    "measure (a foot off the force plates): left out (drop), refused (error) "
+                    "or used anyway (keep)",
+                    choices=("drop", "error", "keep"),
+                ),
             },
             doc="recorded OpenSim trial",
         ),
@@ -988,28 +996,109 @@ def opensim_trials(cfg, base, info, base_dir: Path, say):
         q = pre.filter_q(base, q, rate, fc)
         force, moment = _filter_loads(force, cop, moment, rate, fc)
     qd, qdd = pre.differentiate(base, q, rate)
+    # spans where a foot stands off the plates: the CoM cannot be integrated from such loads
+    flag, short = unmeasured_support(base, q, rate, force)
+    spans = _runs(~flag)
+    if flag.any():
+        gone = ", ".join(f"{times[a]:.2f}-{times[b - 1]:.2f} s" for a, b in _runs(flag))
+        msg = (
+            f"{mot.name} + {xml.name}: at {gone} the kinematics need up to "
+            f"{short[flag].max():.2f} body weights more vertical support than the external "
+            "loads measure (a foot off the force plates?)"
+        )
+        mode = oc["unmeasured_support"]
+        if mode == "error":
+            raise ValueError(
+                f"{msg}; set opensim.start/end to a span with complete ground reactions, or "
+                "opensim.unmeasured_support = 'drop'"
+            )
+        if mode == "drop":
+            say(f"opensim: {msg}: those frames are left out")
+        else:
+            say(f"opensim: {msg}: kept (opensim.unmeasured_support = 'keep')")
+            spans = [(0, T)]
     seg = oc["segments"]
     n = T if seg <= 0 else max(int(round(seg / (times[1] - times[0]))), 8)
     trials = []
-    for a in range(0, T - 7, n):
-        sl = slice(a, min(a + n, T))
-        trials.append(
-            {
-                "time": times[sl] - times[sl][0],
-                "q": q[sl],
-                "qd": qd[sl],
-                "qdd": qdd[sl],
-                "force": force[sl],
-                "cop": cop[sl],
-                "moment": moment[sl],
-                "contact": contact[sl],
-                "measured_force": force[sl].copy(),
-                "measured_force_raw": raw_force[sl],
-                "name": f"{mot.stem}[{times[sl][0]:.2f}s]",
-            }
+    for s0, s1 in spans:
+        if s1 - s0 < 8:
+            continue
+        for a in range(s0, s1 - 7, n):
+            sl = slice(a, min(a + n, s1))
+            trials.append(
+                {
+                    "time": times[sl] - times[sl][0],
+                    "q": q[sl],
+                    "qd": qd[sl],
+                    "qdd": qdd[sl],
+                    "force": force[sl],
+                    "cop": cop[sl],
+                    "moment": moment[sl],
+                    "contact": contact[sl],
+                    "measured_force": force[sl].copy(),
+                    "measured_force_raw": raw_force[sl],
+                    "name": f"{mot.stem}[{times[sl][0]:.2f}s]",
+                }
+            )
+    if not trials:
+        raise ValueError(
+            f"{mot.name} + {xml.name}: no span of 8 frames or more with complete ground reactions"
         )
-    say(f"opensim: {len(trials)} trial(s), {T} frames from {mot.name} and {xml.name}")
+    used = sum(len(t["time"]) for t in trials)
+    say(f"opensim: {len(trials)} trial(s), {used} of {T} frames from {mot.name} and {xml.name}")
     return trials
+
+
+def unmeasured_support(skel, q, rate, force, *, deficit=0.5, min_duration=0.1):
+    """Frames where the body is supported by something the external loads do not measure.
+
+    The vertical force the kinematics require, m (a_z - g_z) from the whole-body CoM
+    acceleration, is compared with the measured total vertical force: where the measured force
+    falls short by more than ``deficit`` body weights for at least ``min_duration`` seconds, a
+    foot stands off the force plates (or a plate is missing from the loads). Flight (a_z = g)
+    needs no support and is never flagged; impact peaks the filtered kinematics miss give
+    measured > required and are not flagged either.
+
+    Args:
+        skel: the model.
+        q: its coordinates (T, nq), filtered.
+        rate: frame rate [Hz].
+        force: measured contact forces (T, C, 3) in the model's world frame [N].
+        deficit: shortfall that counts [body weights].
+        min_duration: shortest run of such frames that counts [s]; flagged runs are widened by
+            half of it on either side.
+
+    Returns:
+        (flag (T,) bool, shortfall (T,) in body weights).
+    """
+    import jax
+
+    from .kinematics import center_of_mass
+
+    g = np.asarray(skel.gravity, float)
+    gn = float(np.linalg.norm(g))
+    up = -g / gn
+    m = float(np.sum(np.asarray(skel.mass)))
+    com = np.asarray(jax.jit(jax.vmap(lambda qq: center_of_mass(skel, qq)[1]))(q), float)
+    a = np.gradient(np.gradient(com, axis=0), axis=0) * rate**2
+    need = m * (a - g) @ up
+    got = np.asarray(force, float).sum(1) @ up
+    short = (need - got) / (m * gn)
+    bad = short > deficit
+    # keep only runs of at least min_duration, then widen them by half of it (the ramps)
+    n = max(int(round(min_duration * rate)), 1)
+    flag = np.zeros_like(bad)
+    for a, b in _runs(bad):
+        if b - a >= n:
+            flag[max(a - n // 2, 0) : b + n // 2] = True
+    return flag, short
+
+
+def _runs(mask):
+    """(start, stop) index pairs of the runs of True in a 1-D boolean array."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    d = np.diff(m.astype(int))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
 
 
 def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before, after):

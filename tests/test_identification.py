@@ -674,3 +674,34 @@ def test_identification_programs_are_traced_at_full_precision():
     eqn = jax.make_jaxpr(fit_jit(f))(jnp.ones((2, 2))).jaxpr.eqns[0]
     inner = eqn.params["jaxpr"].jaxpr.eqns[0]
     assert inner.params["precision"] == (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+
+
+def test_unmeasured_support_is_found_where_a_foot_is_off_the_plates(mini):
+    from jaxbio.cli_identify import unmeasured_support
+
+    rng = np.random.default_rng(21)
+    tr = _consistent_trial(mini, rng, T=120)  # 100 Hz, loads balance the motion
+    q, force = tr["q"], np.asarray(tr["force"])
+    flag, short0 = unmeasured_support(mini, q, 100.0, force)
+    assert not flag.any() and np.abs(short0[2:-2]).max() < 0.02
+    # a foot off the plates from 0.40 to 0.70 s: nothing measured there; the shortfall is the
+    # missing vertical force in body weights, and the flag covers it plus 0.05 s either side
+    off = force.copy()
+    off[40:70] = 0.0
+    flag, short = unmeasured_support(mini, q, 100.0, off)
+    np.testing.assert_array_equal(np.flatnonzero(flag), np.arange(35, 75))
+    weight = float(np.sum(np.asarray(mini.mass))) * 9.81
+    np.testing.assert_allclose(short - short0, (force - off)[..., 2].sum(1) / weight, atol=1e-9)
+    assert short[40:70].min() > 0.7
+    # one foot of two off the plates (40 % of the support missing): below the 0.5 BW deficit
+    part = force.copy()
+    part[40:70, 1] = 0.0
+    assert not unmeasured_support(mini, q, 100.0, part)[0].any()
+    # flight: the CoM falls with g and no load is measured; no support is missing
+    t = tr["time"]
+    fall = q.copy()
+    fall[:, 2] -= 0.5 * 9.81 * t**2
+    flag, short = unmeasured_support(mini, fall, 100.0, np.zeros_like(force))
+    assert not flag.any()
+    expect = short0 + force[..., 2].sum(1) / weight - 1.0  # the same motion, less g
+    np.testing.assert_allclose(short[2:-2], expect[2:-2], atol=1e-6)
