@@ -204,6 +204,13 @@ SCHEMA = Table(
                 "min_mass": _opt(
                     float, 0.0, "free only segments heavier than this [kg]", minimum=0.0
                 ),
+                "bodies": _opt(
+                    list,
+                    [],
+                    "free only these segments' masses and CoMs (empty: all above min_mass); "
+                    "e.g. ['torso'] with masses = false for an RRA-like torso CoM adjustment",
+                    item=str,
+                ),
                 "ml_shape": _opt(
                     str,
                     "vertical",
@@ -659,6 +666,8 @@ def identify_segments(cfg, skel, trials, say, progress=True):
     v0 = np.stack([np.polyfit(np.arange(5) * dt[i], com[i, :5], 1)[0] for i in range(len(dt))])
     heavy = [b for b in range(skel.nbody) if float(skel.mass[b]) > ic["min_mass"]]
     names = [skel.body_names[b] for b in heavy]
+    if ic["bodies"]:
+        names = [b for b in names if b in ic["bodies"]]
     pm = PM.param_map(
         skel,
         masses=names if ic["masses"] else False,
@@ -893,6 +902,15 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
         jax.config.update("jax_enable_x64", True)
     t_start = time.time()
     base, info, model_path = _load_model(cfg, base_dir)
+    unknown = [b for b in cfg["identify"]["bodies"] if b not in base.body_names]
+    if unknown:
+        raise ConfigError(
+            [
+                f"identify.bodies: no body named {', '.join(map(repr, unknown))} in the model "
+                f"(its bodies: {', '.join(base.body_names)})"
+            ],
+            "config",
+        )
     summary = {
         "config": cfg,
         "model": str(model_path) if model_path is not None else "template: whole_body_model",

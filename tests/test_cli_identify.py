@@ -164,3 +164,14 @@ def test_identified_osim_carries_the_new_segment_parameters(rel, shared_data, tm
         b = bodies.get(i)
         j = skel.body_names.index(b.getName())
         assert b.getMass() == pytest.approx(float(new.mass[j]), rel=1e-10)
+
+
+def test_free_bodies_that_the_model_lacks_are_refused(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(CONFIG.replace("estimate_ml = true", 'estimate_ml = true\nbodies = ["trunk"]'))
+    out = tmp_path / "out"
+    assert main(["identify", str(cfg), "--out", str(out), "-q"]) != 0
+    err = capsys.readouterr().err
+    assert "identify.bodies: no body named 'trunk'" in err and "'pelvis'" not in err
+    assert "pelvis" in err  # the model's bodies are listed
+    assert not out.exists() or not any(out.iterdir())
