@@ -1,0 +1,373 @@
+"""Muscle recruitment: muscle forces that produce given joint torques (static optimisation).
+
+The inverse problem of a musculoskeletal model: at each frame, the generalised forces ``tau``
+from inverse dynamics must be produced by muscle tensions ``t`` (``R^T t = tau`` with the
+moment arms ``R``), and among the infinitely many solutions the central nervous system is
+assumed to pick the one that minimises a recruitment criterion (Crowninshield and Brand 1981;
+the polynomial criteria of AnyBody, Damsgaard et al. 2006):
+
+    minimise   sum_i (t_i / N_i)^p  +  sum_j (r_j / rho_j)^2
+    subject to R^T t + r = tau,  0 <= t_i <= N_i,
+
+with muscle strengths ``N_i`` (maximal isometric force) and reserve actuators ``r_j`` (one
+per driven coordinate, weak by default, as in OpenSim's static optimisation) that keep every
+frame feasible and show where the muscles cannot produce the torque. ``t_i / N_i`` is the
+muscle activity (1 = the muscle at its strength); ``p = 2`` is the quadratic criterion, larger
+``p`` spreads the load more evenly (``p -> infinity`` is AnyBody's min/max criterion).
+
+- :class:`MuscleModel` reads the muscles of a MuJoCo model (MJCF; e.g. MyoSuite): names,
+  strengths and the couplings of dependent joints (MuJoCo joint equalities, e.g. the knee's
+  translations and rotations as polynomials of the knee angle), and gives moment arms from
+  MuJoCo C at any pose.
+- :func:`recruit` solves the problem above for a batch of frames in JAX (jitted, float32 and
+  float64): a primal-dual interior-point method on the muscle activities with a fixed number
+  of Newton steps, and the projected-gradient (KKT) residual to judge convergence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+__all__ = ["MuscleModel", "Recruitment", "recruit"]
+
+
+@dataclass(frozen=True)
+class _Coupling:
+    dependent: int  # dof index of the dependent joint
+    independent: int  # dof index of the joint it follows
+    coef: tuple  # polynomial a0..a4 of (x - x0)
+    y0: float
+    x0: float
+
+
+class MuscleModel:
+    """The muscles of a MuJoCo model and the coupled coordinates they act through.
+
+    Attributes:
+        model: the ``mujoco.MjModel``.
+        names: muscle (actuator) names, (nu,).
+        strength: maximal isometric force of each muscle [N], (nu,).
+        dof_names: MuJoCo's degrees of freedom in qvel order (those of
+            :func:`jaxbio.load_mjcf` as well), (nv,).
+        driven: dof indices of the independent coordinates the recruitment balances: every
+            hinge/slide dof that no joint equality makes dependent (the free root is left
+            out: muscles are internal forces and cannot move it).
+        couplings: dependent dof -> (independent dof, polynomial) from MuJoCo joint equalities.
+    """
+
+    def __init__(self, model, *, name: str = "model"):
+        import mujoco
+
+        m = model
+        self.model = m
+        self._m = m
+        self._d = mujoco.MjData(m)
+        self.name = name
+        mus = [
+            i
+            for i in range(m.nu)
+            if m.actuator_gaintype[i] == mujoco.mjtGain.mjGAIN_MUSCLE
+            or m.actuator_dyntype[i] == mujoco.mjtDyn.mjDYN_MUSCLE
+        ]
+        if not mus:
+            raise ValueError(f"{name}: no muscle actuators (MuJoCo <muscle>) in the model")
+        self._act = np.asarray(mus, int)
+        self.names = tuple(m.actuator(i).name or f"muscle{i}" for i in mus)
+        # MuJoCo stores the maximal isometric force in gainprm[2] (computed by the compiler
+        # from `scale` when the file gives force = -1)
+        self.strength = np.asarray([float(m.actuator_gainprm[i, 2]) for i in mus])
+        if np.any(~np.isfinite(self.strength)) or np.any(self.strength <= 0):
+            bad = [n for n, s in zip(self.names, self.strength, strict=True) if not s > 0]
+            raise ValueError(f"{name}: muscles without a positive strength: {bad}")
+        dof_names = []
+        for j in range(m.njnt):
+            jn = m.joint(j).name or f"joint{j}"
+            n = {0: 6, 1: 3}.get(int(m.jnt_type[j]), 1)
+            dof_names += [jn] if n == 1 else [f"{jn}_{k}" for k in range(n)]
+        self.dof_names = tuple(dof_names)
+        self.nv = m.nv
+        couplings = []
+        for e in range(m.neq):
+            if int(m.eq_type[e]) != int(mujoco.mjtEq.mjEQ_JOINT) or not m.eq_active0[e]:
+                continue
+            j1, j2 = int(m.eq_obj1id[e]), int(m.eq_obj2id[e])
+            if j2 < 0:  # a joint locked to a constant
+                couplings.append(
+                    _Coupling(int(m.jnt_dofadr[j1]), -1, (float(m.eq_data[e, 0]),), 0.0, 0.0)
+                )
+                continue
+            couplings.append(
+                _Coupling(
+                    int(m.jnt_dofadr[j1]),
+                    int(m.jnt_dofadr[j2]),
+                    tuple(float(c) for c in m.eq_data[e, :5]),
+                    float(m.qpos0[m.jnt_qposadr[j1]]),
+                    float(m.qpos0[m.jnt_qposadr[j2]]),
+                )
+            )
+        self.couplings = tuple(couplings)
+        dep = {c.dependent for c in couplings}
+        driven = []
+        for j in range(m.njnt):
+            if int(m.jnt_type[j]) in (2, 3):  # slide, hinge
+                a = int(m.jnt_dofadr[j])
+                if a not in dep:
+                    driven.append(a)
+        self.driven = tuple(driven)
+
+    @classmethod
+    def from_mjcf(cls, path_or_xml: str | Path) -> MuscleModel:
+        """Read the muscles of an MJCF file (or XML string) with MuJoCo's own parser."""
+        import mujoco
+
+        s = str(path_or_xml)
+        if s.lstrip().startswith("<"):
+            return cls(mujoco.MjModel.from_xml_string(s), name="xml")
+        p = Path(s)
+        if not p.is_file():
+            raise FileNotFoundError(f"`path_or_xml`: no such file: {s!r}")
+        return cls(mujoco.MjModel.from_xml_path(str(p)), name=p.name)
+
+    # ---- coordinates ---------------------------------------------------------------------
+    def coupled_qpos(self, qpos: np.ndarray) -> np.ndarray:
+        """``qpos`` (..., nq) with every dependent joint set from the joint it follows."""
+        q = np.array(qpos, float, copy=True)
+        qadr = self._m.jnt_qposadr
+        dof_jnt = self._m.dof_jntid
+        for c in self.couplings:
+            a = qadr[dof_jnt[c.dependent]]
+            if c.independent < 0:
+                q[..., a] = c.coef[0]
+                continue
+            x = q[..., qadr[dof_jnt[c.independent]]] - c.x0
+            q[..., a] = c.y0 + sum(ck * x**k for k, ck in enumerate(c.coef))
+        return q
+
+    def coupling_matrix(self, qpos: np.ndarray) -> np.ndarray:
+        """G (..., nv, ndriven): velocities of all dofs per unit velocity of the driven ones.
+
+        Generalised forces of the driven coordinates are ``G^T tau``; moment arms ``R G``.
+        """
+        qpos = np.asarray(qpos, float)
+        shape = qpos.shape[:-1]
+        G = np.zeros((*shape, self.nv, len(self.driven)))
+        col = {d: k for k, d in enumerate(self.driven)}
+        for d, k in col.items():
+            G[..., d, k] = 1.0
+        qadr = self._m.jnt_qposadr
+        dof_jnt = self._m.dof_jntid
+        for c in self.couplings:
+            if c.independent < 0 or c.independent not in col:
+                continue
+            x = qpos[..., qadr[dof_jnt[c.independent]]] - c.x0
+            G[..., c.dependent, col[c.independent]] = sum(
+                k * ck * x ** (k - 1) for k, ck in enumerate(c.coef) if k > 0
+            )
+        return G
+
+    # ---- moment arms -----------------------------------------------------------------------
+    def moment_arms(self, qpos: np.ndarray) -> np.ndarray:
+        """Moment arms R (T, nu, nv) at each pose: ``tau = R^T t`` for tensions ``t >= 0``.
+
+        From MuJoCo C (tendon Jacobians of ``mj_fwdPosition``); MuJoCo's actuator moment has
+        the opposite sign, since a muscle's actuator force is negative when it pulls.
+        """
+        import mujoco
+
+        qpos = np.atleast_2d(np.asarray(qpos, float))
+        if qpos.ndim != 2 or qpos.shape[1] != self._m.nq:
+            raise ValueError(f"`qpos` must have shape (T, {self._m.nq}), got {qpos.shape}")
+        if not np.all(np.isfinite(qpos)):
+            raise ValueError("`qpos` holds NaN or inf")
+        m, d = self._m, self._d
+        out = np.zeros((qpos.shape[0], len(self.names), m.nv))
+        dense = np.zeros((m.nu, m.nv))
+        for k, q in enumerate(qpos):
+            d.qpos[:] = q
+            mujoco.mj_fwdPosition(m, d)
+            mujoco.mju_sparse2dense(
+                dense, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind
+            )
+            out[k] = -dense[self._act]
+        return out
+
+    def driven_problem(self, qpos: np.ndarray, tau: np.ndarray):
+        """Moment arms and torques of the driven coordinates: (R G (T, nu, nd), G^T tau (T, nd)).
+
+        Args:
+            qpos: poses (T, nq); dependent joints must already follow their couplings.
+            tau: generalised forces (T, nv) from inverse dynamics in MuJoCo's qvel order.
+        """
+        qpos = np.atleast_2d(np.asarray(qpos, float))
+        tau = np.atleast_2d(np.asarray(tau, float))
+        if tau.shape != (qpos.shape[0], self.nv):
+            raise ValueError(
+                f"`tau` must have shape ({qpos.shape[0]}, {self.nv}) to match `qpos`, "
+                f"got {tau.shape}"
+            )
+        G = self.coupling_matrix(qpos)
+        R = self.moment_arms(qpos)
+        return np.einsum("tmv,tvd->tmd", R, G), np.einsum("tvd,tv->td", G, tau)
+
+    @property
+    def driven_names(self) -> tuple[str, ...]:
+        """Names of the driven coordinates (the columns of the driven problem)."""
+        return tuple(self.dof_names[d] for d in self.driven)
+
+
+class Recruitment(eqx.Module):
+    """Result of :func:`recruit` (arrays with the batch shape of the inputs in front).
+
+    Attributes:
+        force: muscle tensions [N], (..., nu).
+        activity: tension / strength, (..., nu).
+        reserve: reserve actuator torques/forces [N m or N], (..., nd): what the muscles
+            leave of ``tau`` (``R^T t + reserve = tau``).
+        kkt: projected-gradient norm of the criterion, relative to its gradient at zero
+            tension (below ~1e-6: converged), (...,).
+        objective: criterion value at the solution, (...,).
+    """
+
+    force: Array
+    activity: Array
+    reserve: Array
+    kkt: Array
+    objective: Array
+
+
+def recruit(
+    R: Float[Array, "... nu nd"],
+    tau: Float[Array, "... nd"],
+    strength: Float[Array, "... nu"],
+    *,
+    power: float = 2.0,
+    reserve: float | Float[Array, " nd"] = 1.0,
+    iterations: int = 40,
+) -> Recruitment:
+    """Muscle tensions that produce ``tau`` with the least recruitment criterion.
+
+    Solves ``min sum (t/N)^p + sum (r/rho)^2  s.t.  R^T t + r = tau, 0 <= t <= N`` frame by
+    frame (leading batch dimensions are vmapped).
+
+    Args:
+        R: moment arms of the muscles about the driven coordinates [m or 1], (..., nu, nd)
+            (:meth:`MuscleModel.driven_problem`).
+        tau: generalised forces of the driven coordinates [N m or N], (..., nd).
+        strength: muscle strengths N [N], (..., nu) or (nu,).
+        power: exponent p of the criterion, >= 2.
+        reserve: reserve actuator strength rho [N m] per driven coordinate (scalar or (nd,)).
+            Small values make reserves expensive: they then carry only what the muscles
+            cannot.
+        iterations: interior-point iterations (fixed, so that the solver jits; 30 reach
+            round-off on the MyoSuite leg's 80 muscles in float64).
+
+    Returns:
+        :class:`Recruitment`.
+    """
+    if not power >= 2.0:
+        raise ValueError(
+            f"`power` must be >= 2 (a convex, twice differentiable criterion), got {power}"
+        )
+    R = jnp.asarray(R)
+    tau = jnp.asarray(tau, R.dtype)
+    N = jnp.asarray(strength, R.dtype)
+    if R.ndim < 2:
+        raise ValueError(f"`R` must have shape (..., nu, nd), got {R.shape}")
+    nu, nd = R.shape[-2:]
+    if tau.shape[-1] != nd:
+        raise ValueError(f"`tau` must end in nd = {nd} (from `R`), got shape {tau.shape}")
+    if N.shape[-1] != nu:
+        raise ValueError(f"`strength` must end in nu = {nu} (from `R`), got shape {N.shape}")
+    rho = jnp.broadcast_to(jnp.asarray(reserve, R.dtype), (nd,))
+    batch = jnp.broadcast_shapes(R.shape[:-2], tau.shape[:-1], N.shape[:-1])
+    R = jnp.broadcast_to(R, (*batch, nu, nd)).reshape(-1, nu, nd)
+    tau = jnp.broadcast_to(tau, (*batch, nd)).reshape(-1, nd)
+    N = jnp.broadcast_to(N, (*batch, nu)).reshape(-1, nu)
+    out = _recruit_batch(R, tau, N, rho, float(power), int(iterations))
+    return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
+
+
+@partial(jax.jit, static_argnums=(4, 5))
+def _recruit_batch(R, tau, N, rho, p, iterations):
+    one = lambda x: _recruit_one(*x, rho, p, iterations)  # noqa: E731
+    if jax.default_backend() == "cpu":
+        # frame by frame: XLA's CPU runtime was seen to deadlock (intermittently, idle) on a
+        # vmapped form with batched Cholesky factorisations inside the loop (jax 0.10); as fast
+        # as the vmapped form here
+        return jax.lax.map(one, (R, tau, N))
+    return jax.vmap(one)((R, tau, N))
+
+
+def _recruit_one(R, tau, N, rho, p, iterations):
+    """One frame, by a primal-dual interior-point method on the activities a = t / N in [0, 1].
+
+    Barrier multipliers ``zl`` (a >= 0) and ``zu`` (a <= 1); each iteration is one Newton step
+    on the perturbed KKT conditions (centring sigma = 0.1, fraction to the boundary 0.99). The
+    problem is convex, so the iteration needs no active-set guesses and a fixed number of
+    steps reaches the optimum to round-off on well-posed frames.
+    """
+    A = R * N[:, None]  # torque per unit activity, (nu, nd)
+    w = 1.0 / rho**2
+    n = A.shape[0]
+    dt = A.dtype
+
+    def f(a):
+        r = tau - A.T @ a
+        return jnp.sum(jnp.abs(a) ** p) + jnp.sum(w * r * r)
+
+    def grad(a):
+        r = tau - A.T @ a
+        return p * jnp.abs(a) ** (p - 1) - 2.0 * A @ (w * r)
+
+    U = A * jnp.sqrt(2.0 * w)  # the reserves' Hessian 2 A W A^T = U U^T
+
+    def step_to_boundary(x, dx):
+        # largest s in (0, 1] with x + s dx >= 0 (times 0.99)
+        ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
+        return jnp.minimum(1.0, 0.99 * jnp.min(ratio))
+
+    def body(carry, _):
+        a, zl, zu = carry
+        u = 1.0 - a
+        mu = (a @ zl + u @ zu) / (2 * n)
+        smu = 0.1 * mu
+        g = grad(a)
+        # Newton matrix D + U U^T: diagonal (criterion and barriers) plus the rank-nd reserve
+        # term, solved by the Woodbury identity with one nd x nd Cholesky factorisation
+        D = p * (p - 1) * jnp.abs(a) ** (p - 2) + zl / a + zu / u
+        rhs = -g + smu / a - smu / u
+        Ui = U / D[:, None]
+        S = jnp.eye(U.shape[1], dtype=dt) + U.T @ Ui
+        Lc = jnp.linalg.cholesky(S)
+        y = jax.scipy.linalg.solve_triangular(Lc, Ui.T @ rhs, lower=True)
+        y = jax.scipy.linalg.solve_triangular(Lc.T, y, lower=False)
+        da = rhs / D - Ui @ y
+        dzl = (smu - a * zl - zl * da) / a
+        dzu = (smu - u * zu + zu * da) / u
+        s_p = jnp.minimum(step_to_boundary(a, da), step_to_boundary(u, -da))
+        s_d = jnp.minimum(step_to_boundary(zl, dzl), step_to_boundary(zu, dzu))
+        new = (a + s_p * da, zl + s_d * dzl, zu + s_d * dzu)
+        # converged to round-off (or a step that is not finite): keep the iterate
+        ok = (mu > jnp.finfo(dt).eps) & jnp.all(jnp.isfinite(jnp.concatenate(new)))
+        return jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), new, carry), None
+
+    init = (jnp.full((n,), 0.5, dt), jnp.ones((n,), dt), jnp.ones((n,), dt))
+    (a, zl, zu), _ = jax.lax.scan(body, init, None, length=iterations)
+    g = grad(a)
+    g0 = jnp.maximum(jnp.linalg.norm(grad(jnp.zeros_like(a))), jnp.finfo(dt).tiny)
+    pg = a - jnp.clip(a - g, 0.0, 1.0)  # projected gradient (zero at the optimum)
+    return Recruitment(
+        force=a * N,
+        activity=a,
+        reserve=tau - A.T @ a,
+        kkt=jnp.linalg.norm(pg) / g0,
+        objective=f(a),
+    )
