@@ -199,6 +199,67 @@ class MuscleModel:
             out[k] = -dense[self._act]
         return out
 
+    def _lengths(self, qpos, qvel):
+        import mujoco
+
+        qpos = np.atleast_2d(np.asarray(qpos, float))
+        if qpos.ndim != 2 or qpos.shape[1] != self._m.nq:
+            raise ValueError(f"`qpos` must have shape (T, {self._m.nq}), got {qpos.shape}")
+        qvel = np.zeros((qpos.shape[0], self._m.nv)) if qvel is None else np.atleast_2d(qvel)
+        if qvel.shape != (qpos.shape[0], self._m.nv):
+            raise ValueError(
+                f"`qvel` must have shape ({qpos.shape[0]}, {self._m.nv}), got {qvel.shape}"
+            )
+        m, d = self._m, self._d
+        L = np.zeros((qpos.shape[0], len(self.names)))
+        V = np.zeros_like(L)
+        for k in range(qpos.shape[0]):
+            d.qpos[:], d.qvel[:] = qpos[k], qvel[k]
+            mujoco.mj_fwdPosition(m, d)
+            mujoco.mj_fwdVelocity(m, d)
+            L[k], V[k] = d.actuator_length[self._act], d.actuator_velocity[self._act]
+        return L, V
+
+    def strength_at(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> np.ndarray:
+        """Active force capacity F0 FL(l) FV(v) of each muscle at each pose [N], (T, nu).
+
+        MuJoCo's muscle model (``mju_muscleGain``: force-length and force-velocity curves of
+        the normalised fibre length and velocity) at full activation; velocities default to
+        zero (isometric). Use it as ``strength`` in :func:`recruit` instead of the isometric
+        maximum :attr:`strength`.
+        """
+        import mujoco
+
+        L, V = self._lengths(qpos, qvel)
+        m = self._m
+        out = np.zeros_like(L)
+        for j, i in enumerate(self._act):
+            lr = np.asarray(m.actuator_lengthrange[i], float)
+            prm = np.asarray(m.actuator_gainprm[i, :9], float)
+            acc0 = float(m.actuator_acc0[i])
+            for k in range(L.shape[0]):
+                out[k, j] = -mujoco.mju_muscleGain(L[k, j], V[k, j], lr, acc0, prm)
+        return out
+
+    def passive_force(self, qpos: np.ndarray) -> np.ndarray:
+        """Passive (parallel elastic) tension of each muscle at each pose [N], (T, nu).
+
+        MuJoCo's ``mju_muscleBias``. Passive tensions act whatever the activation: subtract
+        their torques, ``R^T f_p``, from ``tau`` before recruiting.
+        """
+        import mujoco
+
+        L, _ = self._lengths(qpos, None)
+        m = self._m
+        out = np.zeros_like(L)
+        for j, i in enumerate(self._act):
+            lr = np.asarray(m.actuator_lengthrange[i], float)
+            prm = np.asarray(m.actuator_biasprm[i, :9], float)
+            acc0 = float(m.actuator_acc0[i])
+            for k in range(L.shape[0]):
+                out[k, j] = -mujoco.mju_muscleBias(L[k, j], lr, acc0, prm)
+        return out
+
     def driven_problem(self, qpos: np.ndarray, tau: np.ndarray):
         """Moment arms and torques of the driven coordinates: (R G (T, nu, nd), G^T tau (T, nd)).
 

@@ -216,3 +216,26 @@ def test_myoleg_flexed_legs_held_against_gravity_are_recruited():
         k = mm.driven_names.index(name)
         assert abs(float(res.reserve[0, k])) < 0.02 * abs(td[0, k]) + 0.05
     assert float(np.asarray(res.activity).max()) < 1.0
+
+
+def test_strength_and_passive_force_are_mujocos_muscle_model():
+    import mujoco
+
+    mm = MuscleModel.from_mjcf(ARM)
+    m, d = mm.model, mujoco.MjData(mm.model)
+    rng = np.random.default_rng(4)
+    q = mm.coupled_qpos(rng.uniform(-1.0, 1.0, (5, m.nq)))
+    qd = rng.uniform(-1.0, 1.0, (5, m.nv))
+    S = mm.strength_at(q, qd)
+    P = mm.passive_force(q)
+    for k in range(5):
+        # MuJoCo's actuator force at full activation = gain(l, v) + bias(l): minus the tension
+        d.qpos[:], d.qvel[:] = q[k], 0.0
+        d.act[:] = 1.0
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(-d.actuator_force[:3], mm.strength_at(q[k : k + 1])[0] + P[k],
+                                   rtol=1e-12, atol=1e-9)  # fmt: skip
+        d.qvel[:] = qd[k]
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(-d.actuator_force[:3], S[k] + P[k], rtol=1e-12, atol=1e-9)
+    assert (S > 0).all() and (S <= mm.strength * 1.4 + 1e-9).all()
