@@ -231,15 +231,14 @@ class MuscleModel:
         import mujoco
 
         L, V = self._lengths(qpos, qvel)
-        m = self._m
-        out = np.zeros_like(L)
-        for j, i in enumerate(self._act):
-            lr = np.asarray(m.actuator_lengthrange[i], float)
-            prm = np.asarray(m.actuator_gainprm[i, :9], float)
-            acc0 = float(m.actuator_acc0[i])
-            for k in range(L.shape[0]):
-                out[k, j] = -mujoco.mju_muscleGain(L[k, j], V[k, j], lr, acc0, prm)
-        return out
+        return self._per_muscle(
+            L,
+            lambda k, j, lr, a0, i: (
+                -mujoco.mju_muscleGain(
+                    L[k, j], V[k, j], lr, a0, self._m.actuator_gainprm[i, :9].astype(float)
+                )
+            ),
+        )
 
     def passive_force(self, qpos: np.ndarray) -> np.ndarray:
         """Passive (parallel elastic) tension of each muscle at each pose [N], (T, nu).
@@ -250,14 +249,23 @@ class MuscleModel:
         import mujoco
 
         L, _ = self._lengths(qpos, None)
-        m = self._m
+        return self._per_muscle(
+            L,
+            lambda k, j, lr, a0, i: (
+                -mujoco.mju_muscleBias(
+                    L[k, j], lr, a0, self._m.actuator_biasprm[i, :9].astype(float)
+                )
+            ),
+        )
+
+    def _per_muscle(self, L, fn):
+        """(T, nu) array of ``fn(frame, muscle, lengthrange, acc0, actuator index)``."""
         out = np.zeros_like(L)
         for j, i in enumerate(self._act):
-            lr = np.asarray(m.actuator_lengthrange[i], float)
-            prm = np.asarray(m.actuator_biasprm[i, :9], float)
-            acc0 = float(m.actuator_acc0[i])
+            lr = np.asarray(self._m.actuator_lengthrange[i], float)
+            a0 = float(self._m.actuator_acc0[i])
             for k in range(L.shape[0]):
-                out[k, j] = -mujoco.mju_muscleBias(L[k, j], lr, acc0, prm)
+                out[k, j] = fn(k, j, lr, a0, i)
         return out
 
     def driven_problem(self, qpos: np.ndarray, tau: np.ndarray):

@@ -390,6 +390,17 @@ def _flat_feet(J, pitch):
         )
 
 
+_TRUNK_NECK = ("lumbar_flex", "thoracic_flex", "lumbar_bend", "thoracic_bend", "lumbar_rot",
+               "thoracic_rot", "neck_flex", "neck_bend", "neck_rot")  # fmt: skip
+_TRUNK_NECK_PHASE = (0.0, 0.7, 1.3, 2.1, 0.4, 2.6, 0.9, 1.7, 0.2)
+
+
+def _trunk_neck(J, t, f, amps, freqs):
+    """Trunk and neck joints on sinusoids at unrelated frequencies (``freqs`` times ``f``)."""
+    for name, a, fr, p0 in zip(_TRUNK_NECK, amps, freqs, _TRUNK_NECK_PHASE, strict=True):
+        J.set(name, a * np.sin(2 * np.pi * fr * f * t + p0))
+
+
 def _extras(J, rng, t, amp, legs=True, fmax=1.5):
     leg = ("hip_flex", "knee_flex", "ankle_flex", "hip_add")
     for name in J.idx:
@@ -559,18 +570,8 @@ def design(
                 J.set(f"{sd}_hip_flex", -0.5 * ph)
                 J.set(f"{sd}_shoulder_flex", -0.4 * ph)
             pitch = 0.45 * ph
-            for name, a, fr, p0 in (
-                ("lumbar_flex", 0.3, 1.0, 0.0),
-                ("thoracic_flex", 0.25, 1.45, 0.7),
-                ("lumbar_bend", 0.2, 0.85, 1.3),
-                ("thoracic_bend", 0.15, 1.7, 2.1),
-                ("lumbar_rot", 0.25, 1.15, 0.4),
-                ("thoracic_rot", 0.15, 1.9, 2.6),
-                ("neck_flex", 0.35, 2.1, 0.9),
-                ("neck_bend", 0.25, 1.6, 1.7),
-                ("neck_rot", 0.4, 1.3, 0.2),
-            ):
-                J.set(name, a * np.sin(2 * np.pi * fr * f * t + p0))
+            _trunk_neck(J, t, f, (0.3, 0.25, 0.2, 0.15, 0.25, 0.15, 0.35, 0.25, 0.4),
+                        (1.0, 1.45, 0.85, 1.7, 1.15, 1.9, 2.1, 1.6, 1.3))  # fmt: skip
         elif kind == "sway":
             f = rng.uniform(0.6, 0.9)
             ypos = 0.06 * np.sin(2 * np.pi * f * t)
@@ -687,18 +688,8 @@ def design(
             J.set(f"{sd}_shoulder_abd", -sg * (0.8 + 0.6 * np.cos(2 * np.pi * 1.4 * f * t + ph)))
             J.set(f"{sd}_shoulder_rot", 0.5 * np.sin(2 * np.pi * 1.6 * f * t + ph))
             J.set(f"{sd}_elbow_flex", -0.9 - 0.7 * np.sin(2 * np.pi * 1.8 * f * t + ph))
-        for name, a, fr, p0 in (
-            ("lumbar_flex", 0.35, 1.2, 0.0),
-            ("thoracic_flex", 0.25, 1.9, 0.7),
-            ("lumbar_bend", 0.25, 1.05, 1.3),
-            ("thoracic_bend", 0.2, 2.2, 2.1),
-            ("lumbar_rot", 0.35, 1.45, 0.4),
-            ("thoracic_rot", 0.25, 2.4, 2.6),
-            ("neck_flex", 0.4, 2.3, 0.9),
-            ("neck_bend", 0.3, 1.7, 1.7),
-            ("neck_rot", 0.5, 1.35, 0.2),
-        ):
-            J.set(name, a * np.sin(2 * np.pi * fr * f * t + p0))
+        _trunk_neck(J, t, f, (0.35, 0.25, 0.25, 0.2, 0.35, 0.25, 0.4, 0.3, 0.5),
+                    (1.2, 1.9, 1.05, 2.2, 1.45, 2.4, 2.3, 1.7, 1.35))  # fmt: skip
         _extras(J, rng, t, amp, legs=True, fmax=fmax)
         # begins and ends at rest relative to the body: the designed motion is tapered in
         # over the first and out over the last 0.1 s
