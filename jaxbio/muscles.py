@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["MuscleModel", "Recruitment", "recruit"]
+__all__ = ["MuscleModel", "Recruitment", "contact_actuators", "recruit"]
 
 
 @dataclass(frozen=True)
@@ -58,12 +58,14 @@ class MuscleModel:
         dof_names: MuJoCo's degrees of freedom in qvel order (those of
             :func:`jaxbio.load_mjcf` as well), (nv,).
         driven: dof indices of the independent coordinates the recruitment balances: every
-            hinge/slide dof that no joint equality makes dependent (the free root is left
-            out: muscles are internal forces and cannot move it).
+            hinge/slide dof that no joint equality makes dependent, and with
+            ``include_root=True`` the dofs of free and ball joints as well (muscles, internal
+            forces, cannot move a free root: include it when contact actuators
+            (:func:`contact_actuators`) carry the body).
         couplings: dependent dof -> (independent dof, polynomial) from MuJoCo joint equalities.
     """
 
-    def __init__(self, model, *, name: str = "model"):
+    def __init__(self, model, *, name: str = "model", include_root: bool = False):
         import mujoco
 
         m = model
@@ -117,24 +119,26 @@ class MuscleModel:
         dep = {c.dependent for c in couplings}
         driven = []
         for j in range(m.njnt):
+            a = int(m.jnt_dofadr[j])
             if int(m.jnt_type[j]) in (2, 3):  # slide, hinge
-                a = int(m.jnt_dofadr[j])
                 if a not in dep:
                     driven.append(a)
-        self.driven = tuple(driven)
+            elif include_root:  # free or ball: all of its dofs
+                driven += list(range(a, a + (6 if int(m.jnt_type[j]) == 0 else 3)))
+        self.driven = tuple(sorted(driven))
 
     @classmethod
-    def from_mjcf(cls, path_or_xml: str | Path) -> MuscleModel:
+    def from_mjcf(cls, path_or_xml: str | Path, *, include_root: bool = False) -> MuscleModel:
         """Read the muscles of an MJCF file (or XML string) with MuJoCo's own parser."""
         import mujoco
 
         s = str(path_or_xml)
         if s.lstrip().startswith("<"):
-            return cls(mujoco.MjModel.from_xml_string(s), name="xml")
+            return cls(mujoco.MjModel.from_xml_string(s), name="xml", include_root=include_root)
         p = Path(s)
         if not p.is_file():
             raise FileNotFoundError(f"`path_or_xml`: no such file: {s!r}")
-        return cls(mujoco.MjModel.from_xml_path(str(p)), name=p.name)
+        return cls(mujoco.MjModel.from_xml_path(str(p)), name=p.name, include_root=include_root)
 
     # ---- coordinates ---------------------------------------------------------------------
     def coupled_qpos(self, qpos: np.ndarray) -> np.ndarray:
@@ -268,12 +272,14 @@ class MuscleModel:
                 out[k, j] = fn(k, j, lr, a0, i)
         return out
 
-    def driven_problem(self, qpos: np.ndarray, tau: np.ndarray):
-        """Moment arms and torques of the driven coordinates: (R G (T, nu, nd), G^T tau (T, nd)).
+    def driven_problem(self, qpos: np.ndarray, tau: np.ndarray, extra=None):
+        """Moment arms and torques of the driven coordinates: (R G (T, n, nd), G^T tau (T, nd)).
 
         Args:
             qpos: poses (T, nq); dependent joints must already follow their couplings.
             tau: generalised forces (T, nv) from inverse dynamics in MuJoCo's qvel order.
+            extra: moment arms (T, ne, nv) of further actuators (e.g.
+                :func:`contact_actuators`), appended after the muscles (n = nu + ne).
         """
         qpos = np.atleast_2d(np.asarray(qpos, float))
         tau = np.atleast_2d(np.asarray(tau, float))
@@ -284,12 +290,63 @@ class MuscleModel:
             )
         G = self.coupling_matrix(qpos)
         R = self.moment_arms(qpos)
+        if extra is not None:
+            extra = np.asarray(extra, float)
+            if extra.ndim != 3 or extra.shape[0] != R.shape[0] or extra.shape[2] != self.nv:
+                raise ValueError(
+                    f"`extra` must have shape ({R.shape[0]}, ne, {self.nv}), got {extra.shape}"
+                )
+            R = np.concatenate([R, extra], axis=1)
         return np.einsum("tmv,tvd->tmd", R, G), np.einsum("tvd,tv->td", G, tau)
 
     @property
     def driven_names(self) -> tuple[str, ...]:
         """Names of the driven coordinates (the columns of the driven problem)."""
         return tuple(self.dof_names[d] for d in self.driven)
+
+
+def contact_actuators(skel, q, points, *, mu: float = 0.8, normal=(0.0, 0.0, 1.0)):
+    """Moment arms of unilateral contact actuators: support points that can only push.
+
+    Each point (a body and a point in its frame) gets four actuators along the edges of a
+    friction pyramid around ``normal``, ``(n + mu t) / |n + mu t|`` for the two tangent axes
+    and both signs: non-negative edge forces give any contact force inside the pyramid (the
+    "support points" of AnyBody-style models, recruited together with the muscles). The
+    generalised force of an edge force ``f`` is ``J_p^T d f``: the rows returned.
+
+    Args:
+        skel: the jaxbio Skeleton of the same model (:func:`jaxbio.load_mjcf`).
+        q: poses (T, nq) in the Skeleton's (MuJoCo's) qpos layout.
+        points: sequence of (body name or index, point (3,) in the body frame [m]).
+        mu: friction coefficient of the pyramid.
+        normal: world direction the contacts push along.
+
+    Returns:
+        (moment arms (T, 4 len(points), nv), names (4 len(points),)).
+    """
+    from .kinematics import body_jacobian
+
+    q = jnp.atleast_2d(jnp.asarray(q))
+    if q.shape[-1] != skel.nq:
+        raise ValueError(f"`q` must have shape (T, {skel.nq}), got {q.shape}")
+    if not mu >= 0:
+        raise ValueError(f"`mu` must be >= 0, got {mu}")
+    n = np.asarray(normal, float)
+    n = n / np.linalg.norm(n)
+    t1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(n, t1)
+    edges = [n + mu * s * t for t in (t1, t2) for s in (1.0, -1.0)]
+    D = jnp.asarray(np.stack([e / np.linalg.norm(e) for e in edges]), q.dtype)  # (4, 3)
+    rows, names = [], []
+    for body, point in points:
+        b = body if isinstance(body, int | np.integer) else skel.body_index(body)
+        name = skel.body_names[int(b)]
+        pt = jnp.asarray(point, q.dtype)
+        Jv = jax.jit(jax.vmap(lambda qq, b=int(b), pt=pt: body_jacobian(skel, qq, b, pt)[1]))(q)
+        rows.append(jnp.einsum("ej,tjv->tev", D, Jv))
+        names += [f"{name}{list(np.round(np.asarray(point), 4))}.edge{k}" for k in range(4)]
+    return np.asarray(jnp.concatenate(rows, axis=1)), tuple(names)
 
 
 class Recruitment(eqx.Module):

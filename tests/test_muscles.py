@@ -239,3 +239,71 @@ def test_strength_and_passive_force_are_mujocos_muscle_model():
         mujoco.mj_forward(m, d)
         np.testing.assert_allclose(-d.actuator_force[:3], S[k] + P[k], rtol=1e-12, atol=1e-9)
     assert (S > 0).all() and (S <= mm.strength * 1.4 + 1e-9).all()
+
+
+BOX = """
+<mujoco>
+  <option gravity="0 0 -9.81"/>
+  <worldbody>
+    <body name="box" pos="0 0 0.5">
+      <freejoint/>
+      <inertial pos="0 0 0" mass="12" diaginertia="0.2 0.3 0.4"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_contact_actuators_support_a_body_equally_on_a_symmetric_base():
+    import jaxbio
+    from jaxbio.muscles import contact_actuators
+
+    skel = jaxbio.load_mjcf(BOX)
+    q = np.array([[0.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0]])
+    corners = [("box", (sx * 0.2, sy * 0.1, -0.5)) for sx in (1, -1) for sy in (1, -1)]
+    mu = 0.6
+    Rc, names = contact_actuators(skel, q, corners, mu=mu)
+    assert Rc.shape == (1, 16, 6) and len(names) == 16
+    tau = np.asarray(jaxbio.quasi_static(skel, jnp.asarray(q[0])).tau)[None]
+    W = 12.0 * 9.81
+    res = recruit(Rc, tau, np.full(16, W), reserve=1e-3)
+    # the cheapest support shares the weight equally: every edge carries W sqrt(1+mu^2) / 16
+    np.testing.assert_allclose(np.asarray(res.force[0]), W * np.sqrt(1 + mu**2) / 16, rtol=1e-7)
+    np.testing.assert_allclose(np.asarray(res.reserve[0]), 0.0, atol=1e-6 * W)
+    # a body whose weight acts outside the support cannot be held by the contacts alone
+    far = [("box", (1.0 + sx * 0.05, sy * 0.05, -0.5)) for sx in (1, -1) for sy in (1, -1)]
+    Rf, _ = contact_actuators(skel, q, far, mu=mu)
+    res = recruit(Rf, tau, np.full(16, W), reserve=1e-3)
+    assert abs(float(res.reserve[0, 4])) > 0.1 * W * 0.95  # the tipping moment is left over
+    with pytest.raises(ValueError, match="`q` must have shape"):
+        contact_actuators(skel, np.zeros((1, 6)), corners)
+
+
+@pytest.mark.skipif(not MYOLEG.is_file(), reason="shared MyoSuite data absent")
+def test_myoleg_standing_on_contacts_recruits_the_knee_extensors():
+    import jaxbio
+    from jaxbio.muscles import contact_actuators
+
+    mm = MuscleModel.from_mjcf(MYOLEG, include_root=True)
+    assert mm.driven_names[:6] == tuple(f"root_{k}" for k in range(6))
+    skel = jaxbio.load_mjcf(MYOLEG)
+    q = np.array(mm.model.qpos0)
+    for side in ("r", "l"):
+        for name, v in (("hip_flexion", 0.3), ("knee_angle", 0.5), ("ankle_angle", 0.2)):
+            q[mm.model.jnt_qposadr[mm.model.joint(f"{name}_{side}").id]] = v
+    q = mm.coupled_qpos(q[None])
+    feet = [(b, (0.0, 0.0, 0.0)) for b in ("calcn_r", "toes_r", "calcn_l", "toes_l")]
+    Rc, _ = contact_actuators(skel, q, feet, mu=0.8)
+    tau = np.asarray(jaxbio.quasi_static(skel, jnp.asarray(q[0])).tau)[None]
+    Rd, td = mm.driven_problem(q, tau, extra=Rc)
+    W = float(np.sum(np.asarray(skel.mass))) * 9.81
+    res = recruit(Rd, td, np.concatenate([mm.strength, np.full(16, W)]), reserve=1.0)
+    assert float(res.kkt[0]) < 1e-10
+    np.testing.assert_allclose(np.asarray(res.reserve[0]), 0.0, atol=0.01)
+    # the contacts carry the weight (root vertical force) ...
+    fc = np.asarray(res.force[0, 80:])
+    np.testing.assert_allclose(fc @ Rd[0, 80:, 2], W, rtol=1e-4)
+    # ... and in a semi-squat the vasti are the most active muscles
+    a = np.asarray(res.activity[0, :80])
+    top = {mm.names[i] for i in np.argsort(-a)[:2]}
+    assert top == {"vaslat_r", "vaslat_l"}
