@@ -412,6 +412,13 @@ def recruit(
         raise ValueError(f"`tau` must end in nd = {nd} (from `R`), got shape {tau.shape}")
     if N.shape[-1] != nu:
         raise ValueError(f"`strength` must end in nu = {nu} (from `R`), got shape {N.shape}")
+    for name, x in (("R", R), ("tau", tau), ("strength", N)):
+        if not isinstance(x, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x))):
+            raise ValueError(f"`{name}` holds NaN or inf")
+    if not isinstance(N, jax.core.Tracer) and not bool(jnp.all(N > 0)):
+        raise ValueError("`strength` must be positive for every actuator")
+    if not isinstance(reserve, jax.core.Tracer) and not bool(jnp.all(jnp.asarray(reserve) > 0)):
+        raise ValueError(f"`reserve` must be positive, got {reserve!r}")
     rho = jnp.broadcast_to(jnp.asarray(reserve, R.dtype), (nd,))
     batch = jnp.broadcast_shapes(R.shape[:-2], tau.shape[:-1], N.shape[:-1])
     R = jnp.broadcast_to(R, (*batch, nu, nd)).reshape(-1, nu, nd)

@@ -149,6 +149,12 @@ def test_bad_inputs_are_named():
         recruit(R, np.zeros(2), np.ones(4))
     with pytest.raises(ValueError, match="`power` must be >= 2"):
         recruit(R, np.zeros(2), np.ones(3), power=1.0)
+    with pytest.raises(ValueError, match="`tau` holds NaN"):
+        recruit(R, np.array([0.0, np.nan]), np.ones(3))
+    with pytest.raises(ValueError, match="`reserve` must be positive"):
+        recruit(R, np.zeros(2), np.ones(3), reserve=0.0)
+    with pytest.raises(ValueError, match="`strength` must be positive"):
+        recruit(R, np.zeros(2), np.array([1.0, 0.0, 1.0]))
 
 
 def test_muscle_model_reads_muscles_couplings_and_moment_arms():
