@@ -412,12 +412,14 @@ def recruit(
         raise ValueError(f"`tau` must end in nd = {nd} (from `R`), got shape {tau.shape}")
     if N.shape[-1] != nu:
         raise ValueError(f"`strength` must end in nu = {nu} (from `R`), got shape {N.shape}")
+    # checks on concrete inputs (numpy, so that nothing is staged under an outer jit)
+    concrete = lambda x: not isinstance(x, jax.core.Tracer)  # noqa: E731
     for name, x in (("R", R), ("tau", tau), ("strength", N)):
-        if not isinstance(x, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x))):
+        if concrete(x) and not np.all(np.isfinite(np.asarray(x))):
             raise ValueError(f"`{name}` holds NaN or inf")
-    if not isinstance(N, jax.core.Tracer) and not bool(jnp.all(N > 0)):
+    if concrete(N) and not np.all(np.asarray(N) > 0):
         raise ValueError("`strength` must be positive for every actuator")
-    if not isinstance(reserve, jax.core.Tracer) and not bool(jnp.all(jnp.asarray(reserve) > 0)):
+    if concrete(reserve) and not np.all(np.asarray(reserve) > 0):
         raise ValueError(f"`reserve` must be positive, got {reserve!r}")
     rho = jnp.broadcast_to(jnp.asarray(reserve, R.dtype), (nd,))
     batch = jnp.broadcast_shapes(R.shape[:-2], tau.shape[:-1], N.shape[:-1])
