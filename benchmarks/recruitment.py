@@ -79,11 +79,15 @@ def main(argv=None) -> int:
             t_ = jnp.asarray(td, dt)
             N_ = jnp.asarray(mm.strength, dt)
             t0 = time.perf_counter()
-            res = recruit(R_, t_, N_)
+            res = recruit(R_, t_, N_, power=2.0)
             res.force.block_until_ready()
             comp = time.perf_counter() - t0
-            t_rec = med(lambda R_=R_, t_=t_, N_=N_: recruit(R_, t_, N_).force.block_until_ready(),
-                        args.repeats)  # fmt: skip
+            t_rec = med(
+                lambda R_=R_, t_=t_, N_=N_: recruit(
+                    R_, t_, N_, power=2.0
+                ).force.block_until_ready(),
+                args.repeats,
+            )
             print(f"| {n} | {dt} | {1e6 * t_arm / n:.1f} | {1e6 * t_rec / n:.1f} | "
                   f"{max(comp - t_rec, 0):.1f} | {float(np.max(res.kkt)):.1e} | "
                   f"{float(np.max(np.abs(res.reserve))):.3f} |")  # fmt: skip

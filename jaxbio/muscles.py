@@ -374,7 +374,7 @@ def recruit(
     tau: Float[Array, "... nd"],
     strength: Float[Array, "... nu"],
     *,
-    power: float = 2.0,
+    power: float = 3.0,
     reserve: float | Float[Array, " nd"] = 1.0,
     iterations: int = 40,
 ) -> Recruitment:
@@ -388,7 +388,8 @@ def recruit(
             (:meth:`MuscleModel.driven_problem`).
         tau: generalised forces of the driven coordinates [N m or N], (..., nd).
         strength: muscle strengths N [N], (..., nu) or (nu,).
-        power: exponent p of the criterion, >= 2.
+        power: exponent p of the criterion, >= 2 (3, the default, is the polynomial criterion
+            of paper 002 and AnyBody; 2 that of OpenSim's static optimisation).
         reserve: reserve actuator strength rho [N m] per driven coordinate (scalar or (nd,)).
             Small values make reserves expensive: they then carry only what the muscles
             cannot.

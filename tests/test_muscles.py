@@ -62,17 +62,17 @@ def test_single_muscle_is_analytic():
     # min a^2 + (tau - A a)^2 / rho^2 with A = N r: a = A tau / (rho^2 + A^2) while below 1
     r, N, rho = 0.05, 400.0, 2.0
     for tau in (3.0, 10.0):
-        res = recruit(np.array([[r]]), np.array([tau]), np.array([N]), reserve=rho)
+        res = recruit(np.array([[r]]), np.array([tau]), np.array([N]), power=2.0, reserve=rho)
         A = N * r
         a = A * tau / (rho**2 + A**2)
         np.testing.assert_allclose(float(res.activity[0]), a, rtol=1e-10)
         np.testing.assert_allclose(float(res.reserve[0]), tau - A * a, rtol=1e-9)
     # beyond the muscle's strength (A = 20 N m): it saturates, the reserve takes the rest
-    res = recruit(np.array([[r]]), np.array([60.0]), np.array([N]), reserve=rho)
+    res = recruit(np.array([[r]]), np.array([60.0]), np.array([N]), power=2.0, reserve=rho)
     np.testing.assert_allclose(float(res.activity[0]), 1.0, atol=1e-9)
     np.testing.assert_allclose(float(res.reserve[0]), 40.0, rtol=1e-8)
     # pushing the wrong way: no tension at all
-    res = recruit(np.array([[r]]), np.array([-5.0]), np.array([N]), reserve=rho)
+    res = recruit(np.array([[r]]), np.array([-5.0]), np.array([N]), power=2.0, reserve=rho)
     assert abs(float(res.force[0])) < 1e-8
 
 
@@ -90,7 +90,7 @@ def test_quadratic_recruitment_matches_bounded_least_squares():
     R = np.stack([p[0] for p in probs])
     tau = np.stack([p[1] for p in probs])
     N = np.stack([p[2] for p in probs])
-    res = recruit(R, tau, N, reserve=1.5)
+    res = recruit(R, tau, N, power=2.0, reserve=1.5)
     for k, (Rk, tk, Nk) in enumerate(probs):
         A = Rk * Nk[:, None]
         M = np.vstack([np.eye(len(Nk)), A.T / 1.5])
