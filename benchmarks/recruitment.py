@@ -32,7 +32,7 @@ LEG = ("hip_flexion", "hip_adduction", "hip_rotation", "knee_angle", "ankle_angl
 
 
 def poses(mm, n, rng):
-    m = mm._m
+    m = mm.model
     q = np.tile(m.qpos0, (n, 1))
     for side in ("r", "l"):
         for j in LEG:

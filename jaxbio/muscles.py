@@ -70,7 +70,6 @@ class MuscleModel:
 
         m = model
         self.model = m
-        self._m = m
         self._d = mujoco.MjData(m)
         self.name = name
         mus = [
@@ -144,8 +143,8 @@ class MuscleModel:
     def coupled_qpos(self, qpos: np.ndarray) -> np.ndarray:
         """``qpos`` (..., nq) with every dependent joint set from the joint it follows."""
         q = np.array(qpos, float, copy=True)
-        qadr = self._m.jnt_qposadr
-        dof_jnt = self._m.dof_jntid
+        qadr = self.model.jnt_qposadr
+        dof_jnt = self.model.dof_jntid
         for c in self.couplings:
             a = qadr[dof_jnt[c.dependent]]
             if c.independent < 0:
@@ -166,8 +165,8 @@ class MuscleModel:
         col = {d: k for k, d in enumerate(self.driven)}
         for d, k in col.items():
             G[..., d, k] = 1.0
-        qadr = self._m.jnt_qposadr
-        dof_jnt = self._m.dof_jntid
+        qadr = self.model.jnt_qposadr
+        dof_jnt = self.model.dof_jntid
         for c in self.couplings:
             if c.independent < 0 or c.independent not in col:
                 continue
@@ -178,6 +177,15 @@ class MuscleModel:
         return G
 
     # ---- moment arms -----------------------------------------------------------------------
+    def _poses(self, qpos) -> np.ndarray:
+        """``qpos`` as (T, nq) float64, checked for shape and finiteness."""
+        qpos = np.atleast_2d(np.asarray(qpos, float))
+        if qpos.ndim != 2 or qpos.shape[1] != self.model.nq:
+            raise ValueError(f"`qpos` must have shape (T, {self.model.nq}), got {qpos.shape}")
+        if not np.all(np.isfinite(qpos)):
+            raise ValueError("`qpos` holds NaN or inf")
+        return qpos
+
     def moment_arms(self, qpos: np.ndarray) -> np.ndarray:
         """Moment arms R (T, nu, nv) at each pose: ``tau = R^T t`` for tensions ``t >= 0``.
 
@@ -186,12 +194,8 @@ class MuscleModel:
         """
         import mujoco
 
-        qpos = np.atleast_2d(np.asarray(qpos, float))
-        if qpos.ndim != 2 or qpos.shape[1] != self._m.nq:
-            raise ValueError(f"`qpos` must have shape (T, {self._m.nq}), got {qpos.shape}")
-        if not np.all(np.isfinite(qpos)):
-            raise ValueError("`qpos` holds NaN or inf")
-        m, d = self._m, self._d
+        qpos = self._poses(qpos)
+        m, d = self.model, self._d
         out = np.zeros((qpos.shape[0], len(self.names), m.nv))
         dense = np.zeros((m.nu, m.nv))
         for k, q in enumerate(qpos):
@@ -206,15 +210,13 @@ class MuscleModel:
     def _lengths(self, qpos, qvel):
         import mujoco
 
-        qpos = np.atleast_2d(np.asarray(qpos, float))
-        if qpos.ndim != 2 or qpos.shape[1] != self._m.nq:
-            raise ValueError(f"`qpos` must have shape (T, {self._m.nq}), got {qpos.shape}")
-        qvel = np.zeros((qpos.shape[0], self._m.nv)) if qvel is None else np.atleast_2d(qvel)
-        if qvel.shape != (qpos.shape[0], self._m.nv):
+        qpos = self._poses(qpos)
+        qvel = np.zeros((qpos.shape[0], self.model.nv)) if qvel is None else np.atleast_2d(qvel)
+        if qvel.shape != (qpos.shape[0], self.model.nv):
             raise ValueError(
-                f"`qvel` must have shape ({qpos.shape[0]}, {self._m.nv}), got {qvel.shape}"
+                f"`qvel` must have shape ({qpos.shape[0]}, {self.model.nv}), got {qvel.shape}"
             )
-        m, d = self._m, self._d
+        m, d = self.model, self._d
         L = np.zeros((qpos.shape[0], len(self.names)))
         V = np.zeros_like(L)
         for k in range(qpos.shape[0]):
@@ -239,7 +241,7 @@ class MuscleModel:
             L,
             lambda k, j, lr, a0, i: (
                 -mujoco.mju_muscleGain(
-                    L[k, j], V[k, j], lr, a0, self._m.actuator_gainprm[i, :9].astype(float)
+                    L[k, j], V[k, j], lr, a0, self.model.actuator_gainprm[i, :9].astype(float)
                 )
             ),
         )
@@ -257,7 +259,7 @@ class MuscleModel:
             L,
             lambda k, j, lr, a0, i: (
                 -mujoco.mju_muscleBias(
-                    L[k, j], lr, a0, self._m.actuator_biasprm[i, :9].astype(float)
+                    L[k, j], lr, a0, self.model.actuator_biasprm[i, :9].astype(float)
                 )
             ),
         )
@@ -266,8 +268,8 @@ class MuscleModel:
         """(T, nu) array of ``fn(frame, muscle, lengthrange, acc0, actuator index)``."""
         out = np.zeros_like(L)
         for j, i in enumerate(self._act):
-            lr = np.asarray(self._m.actuator_lengthrange[i], float)
-            a0 = float(self._m.actuator_acc0[i])
+            lr = np.asarray(self.model.actuator_lengthrange[i], float)
+            a0 = float(self.model.actuator_acc0[i])
             for k in range(L.shape[0]):
                 out[k, j] = fn(k, j, lr, a0, i)
         return out
@@ -338,15 +340,19 @@ def contact_actuators(skel, q, points, *, mu: float = 0.8, normal=(0.0, 0.0, 1.0
     t2 = np.cross(n, t1)
     edges = [n + mu * s * t for t in (t1, t2) for s in (1.0, -1.0)]
     D = jnp.asarray(np.stack([e / np.linalg.norm(e) for e in edges]), q.dtype)  # (4, 3)
-    rows, names = [], []
+    bodies, pts, names = [], [], []
     for body, point in points:
-        b = body if isinstance(body, int | np.integer) else skel.body_index(body)
-        name = skel.body_names[int(b)]
-        pt = jnp.asarray(point, q.dtype)
-        Jv = jax.jit(jax.vmap(lambda qq, b=int(b), pt=pt: body_jacobian(skel, qq, b, pt)[1]))(q)
-        rows.append(jnp.einsum("ej,tjv->tev", D, Jv))
+        b = int(body if isinstance(body, int | np.integer) else skel.body_index(body))
+        bodies.append(b)
+        pts.append(jnp.asarray(point, q.dtype))
+        name = skel.body_names[b]
         names += [f"{name}{list(np.round(np.asarray(point), 4))}.edge{k}" for k in range(4)]
-    return np.asarray(jnp.concatenate(rows, axis=1)), tuple(names)
+
+    def frame(qq):  # (npoint * 4, nv): the edges of every point at one pose
+        Jv = jnp.stack([body_jacobian(skel, qq, b, p)[1] for b, p in zip(bodies, pts, strict=True)])
+        return jnp.einsum("ej,pjv->pev", D, Jv).reshape(-1, skel.nv)
+
+    return np.asarray(jax.jit(jax.vmap(frame))(q)), tuple(names)
 
 
 class Recruitment(eqx.Module):

@@ -207,10 +207,10 @@ def test_myoleg_flexed_legs_held_against_gravity_are_recruited():
     mm = MuscleModel.from_mjcf(MYOLEG)
     assert len(mm.names) == 80 and len(mm.driven) == 14
     skel = jaxbio.load_mjcf(MYOLEG)
-    q = np.array(mm._m.qpos0)
+    q = np.array(mm.model.qpos0)
     for side in ("r", "l"):
         for name, v in (("hip_flexion", 0.6), ("knee_angle", 0.9), ("ankle_angle", 0.3)):
-            q[mm._m.jnt_qposadr[mm._m.joint(f"{name}_{side}").id]] = v
+            q[mm.model.jnt_qposadr[mm.model.joint(f"{name}_{side}").id]] = v
     q = mm.coupled_qpos(q[None])
     # quasi-static torques with gravity, the root held (its residual is not the muscles')
     tau = np.asarray(jaxbio.quasi_static(skel, jnp.asarray(q[0])).tau)[None]
