@@ -36,7 +36,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["MuscleModel", "Recruitment", "contact_actuators", "recruit"]
+__all__ = [
+    "LineMuscles",
+    "MuscleModel",
+    "Recruitment",
+    "contact_actuators",
+    "contact_forces",
+    "joint_actuators",
+    "point_wrenches",
+    "recruit",
+    "subtree_wrenches",
+]
 
 
 @dataclass(frozen=True)
@@ -314,14 +324,16 @@ def contact_actuators(skel, q, points, *, mu: float = 0.8, normal=(0.0, 0.0, 1.0
     friction pyramid around ``normal``, ``(n + mu t) / |n + mu t|`` for the two tangent axes
     and both signs: non-negative edge forces give any contact force inside the pyramid (the
     "support points" of AnyBody-style models, recruited together with the muscles). The
-    generalised force of an edge force ``f`` is ``J_p^T d f``: the rows returned.
+    generalised force of an edge force ``f`` is ``J_p^T d f``: the rows returned. With
+    ``mu = 0`` the four edges coincide with the normal (a frictionless support).
 
     Args:
         skel: the jaxbio Skeleton of the same model (:func:`jaxbio.load_mjcf`).
         q: poses (T, nq) in the Skeleton's (MuJoCo's) qpos layout.
         points: sequence of (body name or index, point (3,) in the body frame [m]).
         mu: friction coefficient of the pyramid.
-        normal: world direction the contacts push along.
+        normal: world direction the contacts push along, (3,) or one per frame (T, 3) (a
+            support that moves, such as a rocking seat).
 
     Returns:
         (moment arms (T, 4 len(points), nv), names (4 len(points),)).
@@ -334,25 +346,57 @@ def contact_actuators(skel, q, points, *, mu: float = 0.8, normal=(0.0, 0.0, 1.0
     if not mu >= 0:
         raise ValueError(f"`mu` must be >= 0, got {mu}")
     n = np.asarray(normal, float)
-    n = n / np.linalg.norm(n)
-    t1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    t1 /= np.linalg.norm(t1)
-    t2 = np.cross(n, t1)
-    edges = [n + mu * s * t for t in (t1, t2) for s in (1.0, -1.0)]
-    D = jnp.asarray(np.stack([e / np.linalg.norm(e) for e in edges]), q.dtype)  # (4, 3)
+    if n.shape not in ((3,), (q.shape[0], 3)) or not np.all(np.linalg.norm(n, axis=-1) > 0):
+        raise ValueError(
+            f"`normal` must be a non-zero (3,) vector or one per frame ({q.shape[0]}, 3), "
+            f"got shape {n.shape}"
+        )
+    n = jnp.asarray(np.broadcast_to(n, (q.shape[0], 3)), q.dtype)
+    bodies, pts, names = _contact_points(skel, points, q.dtype)
+
+    def frame(qq, nn):  # (npoint * 4, nv): the edges of every point at one pose
+        D = _pyramid(nn, mu)
+        Jv = jnp.stack([body_jacobian(skel, qq, b, p)[1] for b, p in zip(bodies, pts, strict=True)])
+        return jnp.einsum("ej,pjv->pev", D, Jv).reshape(-1, skel.nv)
+
+    return np.asarray(jax.jit(jax.vmap(frame))(q, n)), tuple(names)
+
+
+def _contact_points(skel, points, dtype):
     bodies, pts, names = [], [], []
     for body, point in points:
         b = int(body if isinstance(body, int | np.integer) else skel.body_index(body))
         bodies.append(b)
-        pts.append(jnp.asarray(point, q.dtype))
+        pts.append(jnp.asarray(point, dtype))
         name = skel.body_names[b]
         names += [f"{name}{list(np.round(np.asarray(point), 4))}.edge{k}" for k in range(4)]
+    return bodies, pts, names
 
-    def frame(qq):  # (npoint * 4, nv): the edges of every point at one pose
-        Jv = jnp.stack([body_jacobian(skel, qq, b, p)[1] for b, p in zip(bodies, pts, strict=True)])
-        return jnp.einsum("ej,pjv->pev", D, Jv).reshape(-1, skel.nv)
 
-    return np.asarray(jax.jit(jax.vmap(frame))(q)), tuple(names)
+def contact_forces(skel, q, points, edge_force, *, mu: float = 0.8, normal=(0.0, 0.0, 1.0)):
+    """World contact forces and points from the edge forces of :func:`contact_actuators`.
+
+    Args:
+        skel: the Skeleton.
+        q: one pose (nq,).
+        points: as for :func:`contact_actuators`.
+        edge_force: non-negative edge forces (4 len(points),) [N].
+        mu: friction coefficient of the pyramid.
+        normal: world direction of the support at this frame (3,).
+
+    Returns:
+        (force at each point (npoint, 3) [N], world position of each point (npoint, 3) [m],
+        body index of each point).
+    """
+    from .kinematics import forward_kinematics
+
+    bodies, pts, _ = _contact_points(skel, points, jnp.result_type(q))
+    D = _pyramid(jnp.asarray(normal, jnp.result_type(q)), mu)
+    f = jnp.einsum("pe,ej->pj", jnp.reshape(edge_force, (len(bodies), 4)), D)
+    kin = forward_kinematics(skel, q)
+    b = np.asarray(bodies)
+    x = kin.position[b] + jnp.einsum("pij,pj->pi", kin.rotation[b], jnp.stack(pts))
+    return f, x, tuple(bodies)
 
 
 class Recruitment(eqx.Module):
@@ -513,3 +557,239 @@ def _recruit_one(R, tau, N, rho, p, iterations):
         kkt=jnp.linalg.norm(pg) / g0,
         objective=f(a),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Line muscles on a jaxbio Skeleton, joint actuators and the forces that bones carry
+# ---------------------------------------------------------------------------------------------
+
+
+def _pyramid(normal, mu: float):
+    """Unit edges (4, 3) of the friction pyramid around ``normal`` (3,) (traceable)."""
+    n = normal / jnp.linalg.norm(normal)
+    ref = jnp.where(
+        jnp.abs(n[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], n.dtype), jnp.eye(3, dtype=n.dtype)[1]
+    )
+    t1 = jnp.cross(n, ref)
+    t1 = t1 / jnp.linalg.norm(t1)
+    t2 = jnp.cross(n, t1)
+    e = jnp.stack([n + mu * s * t for t in (t1, t2) for s in (1.0, -1.0)])
+    return e / jnp.linalg.norm(e, axis=1, keepdims=True)
+
+
+class LineMuscles(eqx.Module):
+    """Muscles as straight lines through via points fixed on the bodies of a Skeleton.
+
+    The musculotendon path of muscle ``m`` runs through its points in order, each a point
+    fixed in a body frame (origin, via points, insertion); its length is the sum of the
+    straight pieces. Moment arms are ``R = -dL/dq`` (the generalised force of tension ``t`` is
+    ``R^T t``), computed exactly by differentiating the lengthening velocity through
+    :func:`jaxbio.kinematics.forward_kinematics`, so they hold for free and ball joints too.
+    This is the via-point muscle of AnyBody and OpenSim without wrapping surfaces.
+
+    Attributes:
+        names: muscle names.
+        strength: strengths N [N], (nm,).
+        point_body: body index of every path point (all muscles, in order).
+        point_pos: path points in their body frames [m], (npoint, 3).
+        muscle_of_point: muscle index of every path point.
+    """
+
+    names: tuple[str, ...] = eqx.field(static=True)
+    strength: Float[Array, " nm"]
+    point_body: tuple[int, ...] = eqx.field(static=True)
+    point_pos: Float[Array, "npoint 3"]
+    muscle_of_point: tuple[int, ...] = eqx.field(static=True)
+
+    @classmethod
+    def from_paths(cls, skel, paths) -> LineMuscles:
+        """Build from ``{name: (strength, [(body, (x, y, z)), ...])}`` (two points or more).
+
+        Raises:
+            ValueError: a path with fewer than two points, an unknown body, a non-positive
+                strength, two consecutive points that coincide on one body.
+        """
+        names, strength, bodies, pos, owner = [], [], [], [], []
+        for m, (name, (N, path)) in enumerate(paths.items()):
+            if not (np.isfinite(N) and N > 0):
+                raise ValueError(f"muscle {name!r}: strength must be > 0 [N], got {N!r}")
+            if len(path) < 2:
+                raise ValueError(
+                    f"muscle {name!r}: a path needs two points or more, got {len(path)}"
+                )
+            prev = None
+            for body, point in path:
+                if isinstance(body, int | np.integer):
+                    b = int(body)
+                    if not 0 <= b < skel.nbody:
+                        raise ValueError(f"muscle {name!r}: body index {b} out of range")
+                else:
+                    if body not in skel.body_names:
+                        raise ValueError(
+                            f"muscle {name!r}: unknown body {body!r}; "
+                            f"bodies: {', '.join(skel.body_names)}"
+                        )
+                    b = skel.body_index(body)
+                p = np.asarray(point, float).reshape(3)
+                if prev is not None and prev[0] == b and np.allclose(prev[1], p):
+                    raise ValueError(
+                        f"muscle {name!r}: two consecutive points coincide on {body!r}"
+                    )
+                prev = (b, p)
+                bodies.append(b)
+                pos.append(p)
+                owner.append(m)
+            names.append(str(name))
+            strength.append(float(N))
+        return cls(
+            tuple(names),
+            jnp.asarray(strength),
+            tuple(bodies),
+            jnp.asarray(np.stack(pos)),
+            tuple(owner),
+        )
+
+    @property
+    def n(self) -> int:
+        """Number of muscles."""
+        return len(self.names)
+
+    def _links(self):
+        own = np.asarray(self.muscle_of_point)
+        i = np.nonzero(own[:-1] == own[1:])[0]
+        return i, i + 1, own[i]
+
+    def points(self, skel, q, qd=None):
+        """World positions (npoint, 3) of the path points (and velocities when ``qd``)."""
+        from .kinematics import forward_kinematics
+
+        kin = forward_kinematics(skel, q, qd)
+        b = np.asarray(self.point_body)
+        rel = jnp.einsum("pij,pj->pi", kin.rotation[b], self.point_pos.astype(kin.position.dtype))
+        x = kin.position[b] + rel
+        if qd is None:
+            return x
+        return x, kin.linear_velocity[b] + jnp.cross(kin.angular_velocity[b], rel)
+
+    def lengths(self, skel, q) -> Float[Array, " nm"]:
+        """Path lengths [m] at one pose."""
+        i, j, m = self._links()
+        x = self.points(skel, q)
+        seg = jnp.linalg.norm(x[j] - x[i], axis=1)
+        return jax.ops.segment_sum(seg, jnp.asarray(m), num_segments=self.n)
+
+    def moment_arms(self, skel, q) -> Float[Array, "nm nv"]:
+        """``R = -dL/dq`` at one pose, (nm, nv) in the qvel layout."""
+        i, j, m = self._links()
+
+        def lengthening(qd):
+            x, v = self.points(skel, q, qd)
+            d = x[j] - x[i]
+            u = d / jnp.linalg.norm(d, axis=1, keepdims=True)
+            return jax.ops.segment_sum(
+                jnp.sum(u * (v[j] - v[i]), axis=1), jnp.asarray(m), num_segments=self.n
+            )
+
+        zeros = jnp.zeros(skel.nv, jnp.result_type(q, self.point_pos))
+        return -jax.jacfwd(lengthening)(zeros)
+
+    def body_wrenches(self, skel, q, tension):
+        """Forces and moments the muscles apply to every body, world frame.
+
+        Returns:
+            (force (nbody, 3) [N], moment about each body origin (nbody, 3) [N m]); each
+            straight piece pulls its two end points towards each other with the tension.
+        """
+        from .kinematics import forward_kinematics
+
+        i, j, m = self._links()
+        x = self.points(skel, q)
+        d = x[j] - x[i]
+        u = d / jnp.linalg.norm(d, axis=1, keepdims=True)
+        f = tension[m][:, None] * u  # on point i (towards j); -f on point j
+        pf = jnp.zeros_like(x).at[i].add(f).at[j].add(-f)
+        return point_wrenches(skel, q, self.point_body, x, pf, kin=forward_kinematics(skel, q))
+
+
+def point_wrenches(skel, q, bodies, x, f, *, kin=None):
+    """Sum point forces into per-body forces and moments about the body origins.
+
+    Args:
+        skel: the Skeleton.
+        q: pose (nq,).
+        bodies: body index of every point (static sequence of ints).
+        x: world points (npoint, 3) [m].
+        f: world forces at those points (npoint, 3) [N].
+        kin: forward kinematics of ``q`` when already computed.
+
+    Returns:
+        (force (nbody, 3), moment about each body origin (nbody, 3)).
+    """
+    from .kinematics import forward_kinematics
+
+    kin = forward_kinematics(skel, q) if kin is None else kin
+    b = jnp.asarray(np.asarray(bodies, int))
+    F = jax.ops.segment_sum(f, b, num_segments=skel.nbody)
+    M = jax.ops.segment_sum(jnp.cross(x - kin.position[b], f), b, num_segments=skel.nbody)
+    return F, M
+
+
+def subtree_wrenches(skel, q, force, moment, *, kin=None):
+    """Per-body wrenches summed over each body's subtree (moments about its root's origin).
+
+    Args:
+        skel: the Skeleton.
+        q: pose (nq,).
+        force: per-body forces (nbody, 3).
+        moment: per-body moments about the body origins (nbody, 3).
+        kin: forward kinematics of ``q`` when already computed.
+
+    Returns:
+        (force (nbody, 3), moment (nbody, 3)): what acts on body ``i`` and all its descendants.
+    """
+    from .kinematics import forward_kinematics
+
+    kin = forward_kinematics(skel, q) if kin is None else kin
+    p = kin.position
+    F, M = list(force), list(moment)
+    for i in reversed(range(skel.nbody)):
+        k = skel.parent[i]
+        if k >= 0:
+            F[k] = F[k] + F[i]
+            M[k] = M[k] + M[i] + jnp.cross(p[i] - p[k], F[i])
+    return jnp.stack(F), jnp.stack(M)
+
+
+def joint_actuators(skel, strengths) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """Torque actuators on single coordinates, a pair (+/-) per coordinate.
+
+    The "joint muscles" of AnyBody models (OpenSim's CoordinateActuators constrained to pull
+    one way each): a coordinate without muscles of its own gets two actuators of strength
+    ``N`` that produce ``+tau`` and ``-tau``, recruited with the muscles by the same criterion.
+
+    Args:
+        skel: the Skeleton.
+        strengths: ``{dof name: strength [N m or N]}``.
+
+    Returns:
+        (moment arms (2 n, nv), strengths (2 n,), names (2 n,)).
+
+    Raises:
+        ValueError: an unknown dof name or a non-positive strength.
+    """
+    rows, N, names = [], [], []
+    for dof, s in strengths.items():
+        if dof not in skel.dof_names:
+            raise ValueError(
+                f"`strengths`: unknown coordinate {dof!r}; coordinates: {', '.join(skel.dof_names)}"
+            )
+        if not (np.isfinite(s) and s > 0):
+            raise ValueError(f"`strengths`: {dof!r} must be > 0, got {s!r}")
+        k = skel.dof_names.index(dof)
+        for sign, tag in ((1.0, "+"), (-1.0, "-")):
+            r = np.zeros(skel.nv)
+            r[k] = sign
+            rows.append(r)
+            N.append(float(s))
+            names.append(f"{dof}{tag}")
+    return np.asarray(rows).reshape(-1, skel.nv), np.asarray(N), tuple(names)

@@ -15,11 +15,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from . import seated_push
+from . import seat_vibration, seated_push
 
 __all__ = ["STUDIES", "OutputExistsError", "atomic_output_dir"]
 
-STUDIES = {"seated_push": seated_push}
+STUDIES = {"seated_push": seated_push, "seat_vibration": seat_vibration}
 """Study kind -> module with ``SCHEMA`` and ``run``."""
 
 
