@@ -35,7 +35,9 @@ def _problems(doc):
 def test_every_repository_study_config_loads(path):
     cfg = load_study_config(path)
     assert cfg.path == path
-    assert cfg.kind in ("seated_push",)
+    from jaxbio.studies import STUDIES
+
+    assert cfg.kind in STUDIES and cfg.kind == path.stem
 
 
 @pytest.mark.parametrize("path", IDENTIFY_CONFIGS, ids=[p.name for p in IDENTIFY_CONFIGS])

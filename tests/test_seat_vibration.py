@@ -10,7 +10,7 @@ import pytest
 
 from jaxbio import templates
 from jaxbio.config import ConfigError, load_study_config
-from jaxbio.kinematics import body_jacobian, forward_kinematics, marker_positions
+from jaxbio.kinematics import body_jacobian, forward_kinematics
 from jaxbio.muscles import (
     LineMuscles,
     contact_actuators,
@@ -67,8 +67,9 @@ def muscles(skel):
 
 
 def test_line_muscle_moment_arms_are_minus_the_length_derivative(skel, pose, muscles):
-    R = np.asarray(muscles.moment_arms(skel, jnp.asarray(pose)))
-    L = lambda q: np.asarray(muscles.lengths(skel, jnp.asarray(q)))  # noqa: E731
+    R = np.asarray(jax.jit(lambda q: muscles.moment_arms(skel, q))(jnp.asarray(pose)))
+    lengths = jax.jit(lambda q: muscles.lengths(skel, q))
+    L = lambda q: np.asarray(lengths(jnp.asarray(q)))  # noqa: E731
     h = 1e-6
     # root translations (qvel 0..2 = qpos 0..2) and every hinge (qvel k = qpos k + 1)
     for v, p in [(0, 0), (1, 1), (2, 2)] + [(k, k + 1) for k in range(6, skel.nv)]:
@@ -179,40 +180,37 @@ def test_rocking_motion_is_consistent_and_keeps_the_head_upright(skel):
     th, q, qd, qdd = sv.rocking_motion(skel, q0, t=t, **kw)
     np.testing.assert_allclose(th, A * np.sin(2 * np.pi * f * t), atol=1e-15)
     h = 1e-5
-    for k in range(len(t)):
-        _, qm, qdm, _ = sv.rocking_motion(skel, q0, t=t[k : k + 1] - h, **kw)
-        _, qp, qdp, _ = sv.rocking_motion(skel, q0, t=t[k : k + 1] + h, **kw)
-        # velocities: marker velocities from the Jacobian against finite differences
-        kin = forward_kinematics(skel, jnp.asarray(q[k]), jnp.asarray(qd[k]), jnp.asarray(qdd[k]))
-        xm, xp = (np.asarray(marker_positions(skel, jnp.asarray(x[0]))) for x in (qm, qp))
-        vm = np.asarray(kin.linear_velocity)
-        pm, pp = (
-            np.asarray(forward_kinematics(skel, jnp.asarray(x[0])).position) for x in (qm, qp)
-        )
-        np.testing.assert_allclose(vm, (pp - pm) / (2 * h), atol=1e-8)
-        assert np.all(np.isfinite(xp - xm))
-        # accelerations: body origins' classical accelerations against differences of velocities
-        vmm = np.asarray(
-            forward_kinematics(skel, jnp.asarray(qm[0]), jnp.asarray(qdm[0])).linear_velocity
-        )
-        vpp = np.asarray(
-            forward_kinematics(skel, jnp.asarray(qp[0]), jnp.asarray(qdp[0])).linear_velocity
-        )
-        np.testing.assert_allclose(
-            np.asarray(kin.linear_acceleration), (vpp - vmm) / (2 * h), atol=1e-6
-        )
-        # the pelvis turns with the seat; the head stays upright
-        R = np.asarray(kin.rotation)
-        np.testing.assert_allclose(R[skel.body_index("head")], np.eye(3), atol=1e-14)
-        c, s = np.cos(th[k]), np.sin(th[k])
-        np.testing.assert_allclose(
-            R[skel.body_index("pelvis")], [[1, 0, 0], [0, c, -s], [0, s, c]], atol=1e-14
-        )
+    _, qm, qdm, _ = sv.rocking_motion(skel, q0, t=t - h, **kw)
+    _, qp, qdp, _ = sv.rocking_motion(skel, q0, t=t + h, **kw)
+    fk = jax.jit(jax.vmap(lambda a, b, c: forward_kinematics(skel, a, b, c)))
+    kin, km, kp = fk(q, qd, qdd), fk(qm, qdm, qdd), fk(qp, qdp, qdd)
+    # body velocities against differences of positions, accelerations against differences of
+    # velocities (every body: the angular rates enter through the lever arms)
+    np.testing.assert_allclose(
+        kin.linear_velocity, (kp.position - km.position) / (2 * h), atol=1e-8
+    )
+    np.testing.assert_allclose(
+        kin.linear_acceleration, (kp.linear_velocity - km.linear_velocity) / (2 * h), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        kin.angular_acceleration,
+        (kp.angular_velocity - km.angular_velocity) / (2 * h),
+        atol=1e-6,
+    )
+    # the pelvis turns with the seat; the head stays upright
+    R = np.asarray(kin.rotation)
+    np.testing.assert_allclose(
+        R[:, skel.body_index("head")], np.tile(np.eye(3), (len(t), 1, 1)), atol=1e-14
+    )
+    c, s = np.cos(th), np.sin(th)
+    o, z = np.ones_like(c), np.zeros_like(c)
+    Rx = np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], 1)
+    np.testing.assert_allclose(R[:, skel.body_index("pelvis")], Rx, atol=1e-14)
 
 
 @pytest.fixture(scope="module")
 def cycle(skel):
-    cfg = _cfg("vibration.rate_hz=20.0", "seat.friction=2.0")
+    cfg = _cfg("vibration.rate_hz=20.0", "seat.friction=1.0")
     return cfg, sv.analyse(skel, cfg)
 
 
@@ -265,12 +263,33 @@ def test_static_upright_is_symmetric_and_the_lumbar_joint_carries_the_upper_body
     np.testing.assert_allclose(res.lumbar_force_no_muscles[:, 2], w, rtol=1e-9)
 
 
-def test_without_armrests_and_low_friction_the_body_cannot_be_balanced(skel):
-    # the paper's finding: without arm support the seated body is not balanced at 1 Hz
-    cfg = _cfg("vibration.rate_hz=20.0", "seat.friction=0.5")
-    res = sv.analyse(skel, cfg, armrests=False)
-    assert not res.balanced
-    assert res.summary["root_unbalanced_moment_Nm_max"] > 10.0
+def test_balance_needs_the_friction_the_rocking_asks_for(skel):
+    # With the seat pan and footrest alone (both normal to the seat), the supports can give a
+    # lateral force of at most mu times their normal force. The root force of inverse
+    # dynamics, in the seat frame, says what they must give; where its ratio exceeds mu the
+    # body slides and the recruitment leaves an unbalanced force, elsewhere it need not.
+    for f, mu in ((1.0, 0.5), (0.5, 0.5)):
+        cfg = _cfg(
+            f"vibration.rate_hz={20.0 * f}",  # 21 frames: one compiled program
+            f"vibration.frequency_hz={f}",
+            f"seat.friction={mu}",
+            "seat.backrest=false",
+            "seat.armrests=false",
+        )
+        res = sv.analyse(skel, cfg)
+        F = res.root_force
+        c, s = np.cos(res.theta), np.sin(res.theta)
+        lateral = c * F[:, 1] + s * F[:, 2]  # along the seat's y axis
+        normal = -s * F[:, 1] + c * F[:, 2]
+        need = np.max(np.abs(lateral) / normal)
+        if need > mu:
+            assert not res.balanced
+            # at least the excess over the friction cone is left unbalanced
+            excess = np.max(np.abs(lateral) - mu * normal)
+            assert res.summary["root_unbalanced_force_N_max"] > 0.5 * excess
+        else:
+            assert res.summary["root_unbalanced_force_N_max"] < 1.0
+        assert (f == 1.0) == (need > mu)  # 0.55 at 1 Hz, 0.21 at 0.5 Hz (analytic estimate)
 
 
 def test_config_errors_are_named():

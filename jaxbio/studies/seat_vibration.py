@@ -218,7 +218,13 @@ SCHEMA = Table(
                 ),
                 "footrest": _opt(bool, True, "the feet rest on the footrest (heel and ball)"),
                 "armrests": _opt(bool, True, "the elbows rest on armrests (vertical reaction)"),
-                "friction": _opt(float, 0.5, "Coulomb friction, seat and footrest", minimum=0.0),
+                "backrest": _opt(bool, True, "the back rests on an upright backrest"),
+                "backrest_depth_m": _opt(
+                    float, 0.11, "back surface behind the trunk axis [m]", positive=True
+                ),
+                "friction": _opt(
+                    float, 0.8, "Coulomb friction, seat, backrest and footrest", minimum=0.0
+                ),
                 "compare_without_armrests": _opt(
                     bool, True, "also analyse the set-up without the armrests"
                 ),
@@ -258,6 +264,9 @@ SCHEMA = Table(
                     0.01,
                     "unbalanced root force above this share of body weight: not balanced",
                     positive=True,
+                ),
+                "balance_moment_tolerance_Nm": _opt(
+                    float, 1.0, "unbalanced root moment above this: not balanced", positive=True
                 ),
             },
             doc="muscle recruitment (criterion, strengths, reserves)",
@@ -343,8 +352,14 @@ def _qpos_index(skel, dof: str) -> int:
 
 
 def support_points(skel, seat: dict) -> dict[str, list]:
-    """Support points by group (``seat``, ``feet``, ``elbows``): (body, point in body frame)."""
-    out: dict[str, list] = {"seat": [], "feet": [], "elbows": []}
+    """Support points by group (``seat``, ``feet``, ``elbows``, ``backrest``): (body, point).
+
+    Points are in the body frames. The seat pan carries the ischial tuberosities and the
+    thighs, the footrest the heels and the balls of the feet, the armrests the elbows, the
+    backrest the back of the pelvis (sacrum) and of the thorax (shoulder blades).
+    """
+    out: dict[str, list] = {"seat": [], "feet": [], "elbows": [], "backrest": []}
+    Lp = _segment_length(skel, "pelvis")
     Lthigh = float(np.linalg.norm(np.asarray(skel.body_pos[skel.body_index("r_shank")])))
     foot_len = {}
     for sd in ("r", "l"):
@@ -372,6 +387,10 @@ def support_points(skel, seat: dict) -> dict[str, list]:
         if seat["armrests"]:
             # under the elbow: the forearm frame's -x is down when the elbow is flexed 90 deg
             out["elbows"].append((f"{sd}_forearm", (-0.03, 0.0, -0.02)))
+        if seat["backrest"]:
+            d = seat["backrest_depth_m"]
+            out["backrest"].append(("pelvis", (-d, s * 0.05, 0.7 * Lp)))
+            out["backrest"].append(("thorax", (-d, s * 0.08, 0.1)))
     return out
 
 
@@ -456,6 +475,8 @@ class VibrationResults:
         activity_envelope_muscles: max f/N over the line muscles (T,).
         activity_envelope: max f/N over muscles and joint actuators (T,).
         support_normal: sum of the normal support forces by group [N] {group: (T,)}.
+        root_force: force the supports must apply to the body, from inverse dynamics (the
+            root's joint force), world frame [N] (T, 3).
         root_reserve_force, root_reserve_moment: |unbalanced force| [N], |moment| [N m] (T,).
         kkt: recruitment KKT residual (T,).
         balanced: every frame balanced within the tolerance.
@@ -475,6 +496,7 @@ class VibrationResults:
     activity_envelope_muscles: np.ndarray
     activity_envelope: np.ndarray
     support_normal: dict
+    root_force: np.ndarray
     root_reserve_force: np.ndarray
     root_reserve_moment: np.ndarray
     kkt: np.ndarray
@@ -592,42 +614,50 @@ def analyse(
     mus = trunk_muscles(skel, strength_scale=rc["muscle_strength_scale"])
     # every support point is always computed (one compiled program for every set-up); the
     # ones the set-up lacks get no actuators
-    all_groups = support_points(skel, {**seat, "armrests": True, "footrest": True})
+    all_groups = support_points(
+        skel, {**seat, "armrests": True, "footrest": True, "backrest": True, "thigh_contact": True}
+    )
     used = support_points(skel, seat)
-    pts, bodies, group_of = [], [], []
+    pts, bodies, keys = [], [], []
     for g, lst in all_groups.items():
         for body, p in lst:
             pts.append(p)
             bodies.append(skel.body_index(body))
-            group_of.append(g)
+            keys.append((g, body, tuple(p)))
     sup_pts = jnp.asarray(np.asarray(pts, float))
     head_com = jnp.asarray(skel.com[skel.body_index("head")])
     tau, Fjoint, Rbody, Rm, Jp, a_head = (
         np.asarray(x)
         for x in _frame_quantities(skel, mus, tuple(bodies), sup_pts, head_com, q, qd, qdd)
     )
-    normal = np.asarray(jax.vmap(lambda a: _rot_x(a)[:, 2])(jnp.asarray(theta)))
+    seat_axes = np.asarray(jax.vmap(_rot_x)(jnp.asarray(theta)))  # (T, 3, 3): columns x, y, z
+    normals = {g: seat_axes[:, :, 0 if g == "backrest" else 2] for g in all_groups}
     Rj, Nj, _ = joint_actuators(skel, _joint_strengths(skel, rc["joint_strength_scale"]))
     blocks, spans, k0 = [], {}, mus.n + len(Nj)
     edges = {}
     for g in all_groups:
-        idx = [k for k, gg in enumerate(group_of) if gg == g]
-        if not used[g]:
-            continue
+        # a support the set-up lacks keeps its actuators with zero moment arms: they carry
+        # nothing, and every set-up shares one compiled recruitment
+        idx = [keys.index((g, body, tuple(p))) for body, p in all_groups[g]]
+        on = np.array(
+            [(body, tuple(p)) in [(b, tuple(x)) for b, x in used[g]] for body, p in all_groups[g]]
+        )
         mu = 0.0 if g == "elbows" else seat["friction"]
-        D = _pyramid_np(normal, mu)  # (T, 4, 3)
-        edges[g] = (idx, D)
-        Rc = np.einsum("tej,tpjv->tpev", D, Jp[:, idx]).reshape(T, 4 * len(idx), skel.nv)
-        blocks.append(Rc)
-        spans[g] = (k0, k0 + Rc.shape[1])
-        k0 += Rc.shape[1]
+        D = _pyramid_np(normals[g], mu)  # (T, 4, 3)
+        Rc = np.einsum("tej,tpjv->tpev", D, Jp[:, idx]) * on[None, :, None, None]
+        blocks.append(Rc.reshape(T, 4 * len(idx), skel.nv))
+        if on.any():
+            edges[g] = (idx, D, on)
+            spans[g] = (k0, k0 + 4 * len(idx))
+        k0 += 4 * len(idx)
     R = np.concatenate([Rm, np.broadcast_to(Rj, (T, *Rj.shape)), *blocks], axis=1)
     N = np.concatenate(
         [np.asarray(mus.strength), Nj, np.full(k0 - mus.n - len(Nj), rc["contact_strength_N"])]
     )
+    n_sup = 4 * sum(len(v) for v in used.values())
     say(
-        f"recruitment: {R.shape[1]} actuators ({mus.n} muscles, {len(Nj)} joint, "
-        f"{k0 - mus.n - len(Nj)} support) on {skel.nv} coordinates, p = {rc['power']:g}"
+        f"recruitment: {mus.n + len(Nj) + n_sup} actuators ({mus.n} muscles, {len(Nj)} joint, "
+        f"{n_sup} support) on {skel.nv} coordinates, p = {rc['power']:g}"
     )
     rec = recruit(R, tau, N, power=rc["power"], reserve=rc["reserve"], iterations=rc["iterations"])
     force, act, reserve = (np.asarray(x) for x in (rec.force, rec.activity, rec.reserve))
@@ -638,12 +668,12 @@ def analyse(
     # of inverse dynamics less the muscle and support forces acting on the abdomen's subtree
     point_force = np.zeros((T, len(pts), 3))
     support_normal = {}
-    for g, (idx, D) in edges.items():
+    for g, (idx, D, on) in edges.items():
         a, b = spans[g]
-        e = force[:, a:b].reshape(T, len(idx), 4)
+        e = force[:, a:b].reshape(T, len(idx), 4) * on[None, :, None]
         f = np.einsum("tpe,tej->tpj", e, D)
         point_force[:, idx] = f
-        support_normal[g] = np.einsum("tpj,tj->t", f, normal)
+        support_normal[g] = np.einsum("tpj,tj->t", f, normals[g])
     Fsub = np.asarray(
         _subtree_forces(skel, mus, tuple(bodies), sup_pts, q, force[:, : mus.n], point_force)
     )
@@ -662,7 +692,10 @@ def analyse(
     weight = float(np.sum(np.asarray(skel.mass))) * G
     rf = np.linalg.norm(reserve[:, 0:3], axis=1)
     rm = np.linalg.norm(reserve[:, 3:6], axis=1)
-    balanced = bool(np.all(rf <= rc["balance_tolerance"] * weight))
+    balanced = bool(
+        np.all(rf <= rc["balance_tolerance"] * weight)
+        and np.all(rm <= rc["balance_moment_tolerance_Nm"])
+    )
     env_m = act[:, : mus.n].max(axis=1)
     env = act[:, : mus.n + len(Nj)].max(axis=1)
     k_up = int(np.argmin(np.abs(theta)))  # a frame at theta = 0
@@ -672,7 +705,7 @@ def analyse(
         "amplitude_rad": A,
         "frequency_hz": vib["frequency_hz"],
         "armrests": seat["armrests"],
-        "actuators": {"muscles": mus.n, "joint": len(Nj), "support": int(k0 - mus.n - len(Nj))},
+        "actuators": {"muscles": mus.n, "joint": len(Nj), "support": n_sup},
         "head_acceleration_peak_g": float(head_g.max()),
         "lumbar_compression_N": {
             "min": float(comp.min()),
@@ -710,6 +743,7 @@ def analyse(
         activity_envelope_muscles=env_m,
         activity_envelope=env,
         support_normal=support_normal,
+        root_force=Fjoint[:, 0],
         root_reserve_force=rf,
         root_reserve_moment=rm,
         kkt=np.asarray(rec.kkt),
@@ -859,6 +893,9 @@ def run(config: StudyConfig, out_dir: Path, progress: Callable[[str], None] | No
             "activity_envelope_muscles_pct": 100 * float(np.mean(static.activity_envelope_muscles)),
         },
         "lumbar_compression_peak_over_static": float(s["lumbar_compression_N"]["max"] / c_static),
+        "lumbar_compression_extremes_over_upright": float(
+            s["lumbar_compression_N"]["at_extremes"] / s["lumbar_compression_N"]["at_theta_zero"]
+        ),
         "config": cfg,
     }
     if other is not None:
@@ -904,9 +941,14 @@ def results_table(summary: dict) -> str:
             "",
         ),
         (
+            "lumbar compression, extremes / theta = 0",
+            f"{summary['lumbar_compression_extremes_over_upright']:.2f}",
+            PAPER["lumbar_compression"],
+        ),
+        (
             "lumbar compression, peak / static",
             f"{summary['lumbar_compression_peak_over_static']:.2f}",
-            PAPER["lumbar_compression"],
+            "",
         ),
         (
             "muscle activity envelope, peak [%]",
