@@ -632,7 +632,7 @@ def analyse(
     )
     seat_axes = np.asarray(jax.vmap(_rot_x)(jnp.asarray(theta)))  # (T, 3, 3): columns x, y, z
     normals = {g: seat_axes[:, :, 0 if g == "backrest" else 2] for g in all_groups}
-    Rj, Nj, _ = joint_actuators(skel, _joint_strengths(skel, rc["joint_strength_scale"]))
+    Rj, Nj, jnames = joint_actuators(skel, _joint_strengths(skel, rc["joint_strength_scale"]))
     blocks, spans, k0 = [], {}, mus.n + len(Nj)
     edges = {}
     for g in all_groups:
@@ -699,6 +699,8 @@ def analyse(
     env_m = act[:, : mus.n].max(axis=1)
     env = act[:, : mus.n + len(Nj)].max(axis=1)
     k_up = int(np.argmin(np.abs(theta)))  # a frame at theta = 0
+    names = (*mus.names, *jnames)
+    k_pk = int(np.argmax(env))
     comp = lumbar[:, 2]
     summary = {
         "frames": T,
@@ -721,6 +723,8 @@ def analyse(
             "muscles_max": 100 * float(env_m.max()),
             "all_max": 100 * float(env.max()),
             "muscles_at_theta_zero": 100 * float(env_m[k_up]),
+            "most_active_muscle": mus.names[int(np.argmax(act[:, : mus.n].max(axis=0)))],
+            "most_active_actuator": names[int(np.argmax(act[k_pk, : len(names)]))],
         },
         "support_normal_N_max": {g: float(v.max()) for g, v in support_normal.items()},
         "root_unbalanced_force_N_max": float(rf.max()),
