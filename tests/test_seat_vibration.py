@@ -174,14 +174,17 @@ def test_rocking_motion_is_consistent_and_keeps_the_head_upright(skel):
         seat_height_offset=np.array([0.0, 0.0, 0.09]),
         pivot=np.array([0.0, 0.0, -1.1]),
         shares=(0.4, 0.4, 0.2),
-        amplitude=A,
-        frequency=f,
     )
-    th, q, qd, qdd = sv.rocking_motion(skel, q0, t=t, **kw)
+
+    def motion(tt):
+        a, ad, add = sv.sine_rocking(A, f, tt)
+        return sv.rocking_motion(skel, q0, theta=a, theta_d=ad, theta_dd=add, **kw)
+
+    th, q, qd, qdd = motion(t)
     np.testing.assert_allclose(th, A * np.sin(2 * np.pi * f * t), atol=1e-15)
     h = 1e-5
-    _, qm, qdm, _ = sv.rocking_motion(skel, q0, t=t - h, **kw)
-    _, qp, qdp, _ = sv.rocking_motion(skel, q0, t=t + h, **kw)
+    _, qm, qdm, _ = motion(t - h)
+    _, qp, qdp, _ = motion(t + h)
     fk = jax.jit(jax.vmap(lambda a, b, c: forward_kinematics(skel, a, b, c)))
     kin, km, kp = fk(q, qd, qdd), fk(qm, qdm, qdd), fk(qp, qdp, qdd)
     # body velocities against differences of positions, accelerations against differences of
@@ -290,6 +293,46 @@ def test_balance_needs_the_friction_the_rocking_asks_for(skel):
         else:
             assert res.summary["root_unbalanced_force_N_max"] < 1.0
         assert (f == 1.0) == (need > mu)  # 0.55 at 1 Hz, 0.21 at 0.5 Hz (analytic estimate)
+
+
+def test_a_recorded_seat_motion_gives_the_results_of_the_same_motion_in_closed_form(
+    skel, cycle, tmp_path
+):
+    cfg, sine = cycle
+    t = np.linspace(0.0, 1.0, 501)
+    path = tmp_path / "seat.csv"
+    rows = "\n".join(
+        f"{a:.6f},{b:.10f},0"
+        for a, b in zip(t, np.degrees(0.1 * np.sin(2 * np.pi * t)), strict=True)
+    )
+    path.write_text("time_s,roll_deg,unused\n" + rows + "\n")
+    rec = _cfg(
+        "vibration.rate_hz=20.0",
+        "seat.friction=1.0",
+        'vibration.source="file"',
+        'vibration.path="seat.csv"',
+        'vibration.angle_column="roll_deg"',
+        "vibration.cutoff_hz=6.0",
+    )
+    res = sv.analyse(skel, rec, base_dir=tmp_path)
+    assert len(res.time) == len(sine.time)
+    inner = slice(3, -3)  # filter and one-sided differences at the ends
+    np.testing.assert_allclose(res.theta, sine.theta, atol=2e-4)
+    np.testing.assert_allclose(res.qdd[inner], sine.qdd[inner], rtol=0.03, atol=0.03)
+    np.testing.assert_allclose(res.lumbar_force[inner, 2], sine.lumbar_force[inner, 2], rtol=0.03)
+    # bad files are named with what is wrong
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,roll_rad\n0,0\n")
+    with pytest.raises(ValueError, match="column 'time_s' not in the header"):
+        sv.recorded_rocking(bad, 20.0)
+    bad.write_text("time_s,roll_rad\n" + "\n".join(f"{k % 5},0" for k in range(10)) + "\n")
+    with pytest.raises(ValueError, match="increase strictly"):
+        sv.recorded_rocking(bad, 20.0)
+    bad.write_text("time_s,roll_rad\n" + "\n".join(f"{k},nan" for k in range(10)) + "\n")
+    with pytest.raises(ValueError, match="NaN"):
+        sv.recorded_rocking(bad, 20.0)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        sv.recorded_rocking(tmp_path / "missing.csv", 20.0)
 
 
 def test_config_errors_are_named():

@@ -23,7 +23,9 @@ Pieces:
 
 - :func:`build_model`, :func:`seated_pose`, :func:`support_points`: the occupant and its
   supports.
-- :func:`rocking_motion`: exact poses, velocities and accelerations of the rocking cycle.
+- :func:`sine_rocking`, :func:`recorded_rocking`: the seat angle (the paper's sinusoid, or a
+  recorded time history as the paper suggests) and its derivatives.
+- :func:`rocking_motion`: poses, velocities and accelerations of seat and occupant.
 - :func:`analyse`: inverse dynamics, recruitment, joint and support forces for one set-up.
 - :data:`SCHEMA`, :func:`run`: the ``jaxbio run`` entry.
 
@@ -68,9 +70,11 @@ __all__ = [
     "analyse",
     "build_model",
     "results_table",
+    "recorded_rocking",
     "rocking_motion",
     "run",
     "seated_pose",
+    "sine_rocking",
     "support_points",
     "trunk_muscles",
 ]
@@ -233,12 +237,30 @@ SCHEMA = Table(
         ),
         "vibration": Table(
             {
+                "source": _opt(
+                    str,
+                    "sine",
+                    "the seat motion: a sinusoid or a recorded file",
+                    choices=("sine", "file"),
+                ),
+                "path": _opt(
+                    str, None, "CSV of the recorded seat angle (time_s and the angle column)"
+                ),
+                "angle_column": _opt(
+                    str, "roll_rad", "angle column of the file (radians; *_deg: degrees)"
+                ),
+                "cutoff_hz": _opt(
+                    float,
+                    6.0,
+                    "low-pass of the recorded angle before differentiating [Hz]",
+                    positive=True,
+                ),
                 "amplitude_rad": _opt(float, 0.1, "seat angle amplitude [rad]", minimum=0.0),
                 "frequency_hz": _opt(float, 1.0, "seat oscillation frequency [Hz]", positive=True),
                 "cycles": _opt(float, 1.0, "cycles analysed", positive=True),
                 "rate_hz": _opt(float, 100.0, "frames per second", positive=True),
             },
-            doc="the sinusoidal rocking of the seat",
+            doc="the rocking of the seat (a sinusoid, or a recorded time history)",
         ),
         "recruitment": Table(
             {
@@ -400,12 +422,86 @@ def _rot_x(a):
     return jnp.stack([jnp.stack([o, z, z]), jnp.stack([z, c, -s]), jnp.stack([z, s, c])])
 
 
-def rocking_motion(skel, q_seated, *, seat_height_offset, pivot, shares, amplitude, frequency, t):
-    """Poses, velocities and accelerations of the rocking cycle (exact, no differencing).
+def sine_rocking(amplitude: float, frequency: float, t) -> tuple[np.ndarray, ...]:
+    """Seat angle ``amplitude sin(2 pi f t)`` and its exact derivatives at times ``t``."""
+    t = np.asarray(t, float)
+    w = 2.0 * math.pi * frequency
+    return (
+        amplitude * np.sin(w * t),
+        amplitude * w * np.cos(w * t),
+        -amplitude * w * w * np.sin(w * t),
+    )
 
-    The seat angle is ``theta(t) = amplitude sin(2 pi f t)`` about the world x axis through
-    ``pivot``. The pelvis (root) turns with the seat; lumbar, thoracic and neck lateral
-    bending take ``-share * theta`` each; every other coordinate keeps its seated value.
+
+def recorded_rocking(
+    path, rate_hz: float, *, cutoff_hz: float = 6.0, column: str = "roll_rad"
+) -> tuple[np.ndarray, ...]:
+    """A recorded seat-angle time history: resampled, low-passed and differentiated.
+
+    The paper's suggestion: replace the sinusoid by the recorded motion of a real seat. The
+    file is a CSV table with a header row holding ``time_s`` and the angle column (``roll_rad``
+    in radians, or any ``*_deg`` column in degrees). The angle is interpolated (cubic) onto
+    ``rate_hz``, low-passed (zero-phase Butterworth, ``cutoff_hz``) and differentiated twice.
+
+    Args:
+        path: the CSV file.
+        rate_hz: frames per second of the analysis.
+        cutoff_hz: low-pass cut-off [Hz].
+        column: angle column.
+
+    Returns:
+        (t (T,) from 0, theta, theta', theta'').
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: a missing column, fewer than 8 samples, times not strictly increasing,
+            non-finite values; each message names the file.
+    """
+    from scipy.interpolate import CubicSpline
+
+    from .. import signals
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"seat motion file not found: {str(path)!r}")
+    with open(path) as fh:
+        header = [h.strip() for h in fh.readline().strip().split(",")]
+    for need in ("time_s", column):
+        if need not in header:
+            raise ValueError(
+                f"{path}: column {need!r} not in the header (found: {', '.join(header)})"
+            )
+    try:
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as e:
+        raise ValueError(f"{path}: not a numeric CSV table after the header ({e})") from None
+    if data.shape[1] != len(header):
+        raise ValueError(f"{path}: rows have {data.shape[1]} values, the header {len(header)}")
+    t_in, a_in = data[:, header.index("time_s")], data[:, header.index(column)]
+    if column.endswith("_deg"):
+        a_in = np.radians(a_in)
+    if len(t_in) < 8:
+        raise ValueError(f"{path}: needs 8 samples or more, got {len(t_in)}")
+    if not (np.all(np.isfinite(t_in)) and np.all(np.isfinite(a_in))):
+        raise ValueError(f"{path}: holds NaN or inf (fill gaps before use)")
+    if not np.all(np.diff(t_in) > 0):
+        k = int(np.argmin(np.diff(t_in)))
+        raise ValueError(f"{path}: time must increase strictly (row {k + 2} to {k + 3})")
+    t = np.arange(0.0, t_in[-1] - t_in[0] + 0.5 / rate_hz, 1.0 / rate_hz)
+    t = t[t <= t_in[-1] - t_in[0] + 1e-12]
+    a = CubicSpline(t_in - t_in[0], a_in)(t)
+    a = signals.lowpass(a, cutoff_hz, rate_hz)
+    return t, a, signals.derivative(a, rate_hz, 1), signals.derivative(a, rate_hz, 2)
+
+
+def rocking_motion(skel, q_seated, *, seat_height_offset, pivot, shares, theta, theta_d, theta_dd):
+    """Poses, velocities and accelerations of the rocking seat and its occupant.
+
+    The seat turns by ``theta(t)`` about the world x axis through ``pivot``. The pelvis
+    (root) turns with the seat; lumbar, thoracic and neck lateral bending take
+    ``-share * theta`` each; every other coordinate keeps its seated value. Velocities and
+    accelerations follow exactly from the angle's derivatives (:func:`sine_rocking`,
+    :func:`recorded_rocking`).
 
     Args:
         skel: the whole-body template.
@@ -413,20 +509,14 @@ def rocking_motion(skel, q_seated, *, seat_height_offset, pivot, shares, amplitu
         seat_height_offset: root position (3,) at rest [m].
         pivot: world point (3,) on the rocking axis [m].
         shares: (lumbar, thoracic, neck) shares of the compensation.
-        amplitude: seat angle amplitude [rad].
-        frequency: [Hz].
-        t: times (T,) [s].
+        theta: seat angle (T,) [rad].
+        theta_d: its first time derivative (T,) [rad/s].
+        theta_dd: its second time derivative (T,) [rad/s^2].
 
     Returns:
         (theta (T,), q (T, nq), qd (T, nv), qdd (T, nv)).
     """
-    t = jnp.asarray(t, float)
-    w = 2.0 * math.pi * frequency
-    th, thd, thdd = (
-        amplitude * jnp.sin(w * t),
-        amplitude * w * jnp.cos(w * t),
-        -amplitude * w * w * jnp.sin(w * t),
-    )
+    th, thd, thdd = (jnp.asarray(x, float) for x in (theta, theta_d, theta_dd))
     p0 = jnp.asarray(seat_height_offset, float)
     P = jnp.asarray(pivot, float)
     ex = jnp.array([1.0, 0.0, 0.0])
@@ -568,6 +658,7 @@ def analyse(
     *,
     armrests: bool | None = None,
     amplitude: float | None = None,
+    base_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> VibrationResults:
     """Inverse dynamics and recruitment over the rocking cycle for one set-up.
@@ -576,7 +667,9 @@ def analyse(
         skel: the whole-body template (:func:`build_model`).
         cfg: the validated configuration (``config.data``).
         armrests: override ``seat.armrests``.
-        amplitude: override ``vibration.amplitude_rad`` (0 gives the static upright posture).
+        amplitude: override ``vibration.amplitude_rad`` (0 gives the static upright posture;
+            a recorded motion is scaled to this peak).
+        base_dir: folder that a relative ``vibration.path`` is read from (the config's).
         progress: called with a message at each stage.
 
     Returns:
@@ -587,9 +680,26 @@ def analyse(
     if armrests is not None:
         seat["armrests"] = armrests
     vib, rc = cfg["vibration"], cfg["recruitment"]
-    A = vib["amplitude_rad"] if amplitude is None else amplitude
-    T = max(2, int(round(vib["cycles"] * vib["rate_hz"] / vib["frequency_hz"])) + 1)
-    t = np.arange(T) / vib["rate_hz"]
+    if vib["source"] == "file":
+        if not vib["path"]:
+            raise ValueError("`vibration.path`: a CSV file is needed when source = 'file'")
+        p = Path(vib["path"])
+        p = p if p.is_absolute() or base_dir is None else Path(base_dir) / p
+        t, *angle = recorded_rocking(
+            p, vib["rate_hz"], cutoff_hz=vib["cutoff_hz"], column=vib["angle_column"]
+        )
+        A = float(np.max(np.abs(angle[0])))
+        if amplitude is not None:  # a scaled copy of the recording (0: at rest)
+            angle = [x * (amplitude / A if A > 0 else 0.0) for x in angle]
+            A = amplitude
+        what = f"recorded seat motion {p.name}, peak {A:.3g} rad"
+    else:
+        A = vib["amplitude_rad"] if amplitude is None else amplitude
+        T = max(2, int(round(vib["cycles"] * vib["rate_hz"] / vib["frequency_hz"])) + 1)
+        t = np.arange(T) / vib["rate_hz"]
+        angle = sine_rocking(A, vib["frequency_hz"], t)
+        what = f"seat amplitude {A:.3g} rad at {vib['frequency_hz']:g} Hz"
+    T = len(t)
     q_seat = seated_pose(skel, cfg["posture"])
 
     # place the body: ischial tuberosities on the seat surface (z = 0); the rocking axis
@@ -605,11 +715,11 @@ def analyse(
         seat_height_offset=root,
         pivot=pivot,
         shares=tuple(cfg["posture"]["compensation"]),
-        amplitude=A,
-        frequency=vib["frequency_hz"],
-        t=t,
+        theta=angle[0],
+        theta_d=angle[1],
+        theta_dd=angle[2],
     )
-    say(f"{T} frames, seat amplitude {A:.3g} rad at {vib['frequency_hz']:g} Hz")
+    say(f"{T} frames, {what}")
 
     mus = trunk_muscles(skel, strength_scale=rc["muscle_strength_scale"])
     # every support point is always computed (one compiled program for every set-up); the
@@ -705,7 +815,8 @@ def analyse(
     summary = {
         "frames": T,
         "amplitude_rad": A,
-        "frequency_hz": vib["frequency_hz"],
+        "source": vib["source"],
+        "frequency_hz": vib["frequency_hz"] if vib["source"] == "sine" else None,
         "armrests": seat["armrests"],
         "actuators": {"muscles": mus.n, "joint": len(Nj), "support": n_sup},
         "head_acceleration_peak_g": float(head_g.max()),
@@ -879,13 +990,14 @@ def run(config: StudyConfig, out_dir: Path, progress: Callable[[str], None] | No
     skel = build_model(cfg)
     sub = cfg["subject"]
     say(f"model: whole-body template, {sub['mass_kg']} kg, {sub['stature_m']} m")
-    main = analyse(skel, cfg, progress=say)
+    base = config.path.parent if config.path is not None else None
+    main = analyse(skel, cfg, base_dir=base, progress=say)
     say("static upright posture (reference)")
-    static = analyse(skel, cfg, amplitude=0.0, progress=None)
+    static = analyse(skel, cfg, amplitude=0.0, base_dir=base, progress=None)
     other = None
     if cfg["seat"]["armrests"] and cfg["seat"]["compare_without_armrests"]:
         say("the same without armrests")
-        other = analyse(skel, cfg, armrests=False, progress=None)
+        other = analyse(skel, cfg, armrests=False, base_dir=base, progress=None)
     s = main.summary
     c_static = float(np.mean(static.lumbar_force[:, 2]))
     summary = {
