@@ -141,7 +141,8 @@ TRUNK_MUSCLES = {
     ),
 }
 
-# Strengths [N m] of the joint torque actuators, by coordinate-name pattern (first match).
+# Strengths [N m] of the joint torque actuators, by coordinate-name pattern (first match; a
+# pattern starting with "_" matches anywhere in the name, the others at its start).
 JOINT_STRENGTHS = (
     ("neck_", 60.0),
     ("lumbar_rot", 40.0),
@@ -595,10 +596,11 @@ class VibrationResults:
 
 
 def _joint_strengths(skel, scale: float) -> dict[str, float]:
+    """Actuator strength of every non-root coordinate, from :data:`JOINT_STRENGTHS`."""
     out = {}
     for dof in skel.dof_names[6:]:
         for pat, s in JOINT_STRENGTHS:
-            if pat in dof if not pat.endswith("_") or pat.startswith("_") else dof.startswith(pat):
+            if (pat in dof) if pat.startswith("_") else dof.startswith(pat):
                 out[dof] = scale * s
                 break
         else:
