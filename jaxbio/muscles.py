@@ -22,6 +22,11 @@ muscle activity (1 = the muscle at its strength); ``p = 2`` is the quadratic cri
 - :func:`recruit` solves the problem above for a batch of frames in JAX (jitted, float32 and
   float64): a primal-dual interior-point method on the muscle activities with a fixed number
   of Newton steps, and the projected-gradient (KKT) residual to judge convergence.
+  :func:`recruit_minmax` is the min/max criterion (the least largest activity).
+- :class:`LineMuscles` are via-point muscles on a jaxbio Skeleton (moment arms by autodiff),
+  :func:`joint_actuators` torque actuators on single coordinates, :func:`contact_actuators`
+  compression-only supports; :func:`point_wrenches` and :func:`subtree_wrenches` turn their
+  forces into what each joint's bones carry.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ __all__ = [
     "joint_actuators",
     "point_wrenches",
     "recruit",
+    "recruit_minmax",
     "subtree_wrenches",
 ]
 
@@ -488,6 +494,88 @@ def _recruit_batch(R, tau, N, rho, p, iterations):
         # frame by frame: XLA's CPU runtime was seen to deadlock (intermittently, idle) on a
         # vmapped form with batched Cholesky factorisations inside the loop (jax 0.10); as fast
         # as the vmapped form here
+        return jax.lax.map(one, (R, tau, N))
+    return jax.vmap(one)((R, tau, N))
+
+
+def recruit_minmax(
+    R: Float[Array, "... nu nd"],
+    tau: Float[Array, "... nd"],
+    strength: Float[Array, "... nu"],
+    *,
+    reserve: float | Float[Array, " nd"] = 1e-4,
+    bisections: int = 40,
+    iterations: int = 40,
+    tol: float = 1e-8,
+) -> Recruitment:
+    """The min/max criterion: the least possible largest activity ``max_i t_i / N_i``.
+
+    The limit ``p -> infinity`` of the polynomial criterion (paper 002: the minimum fatigue
+    problem; AnyBody's min/max recruitment). The optimal bound ``beta`` is found by bisection:
+    ``beta`` is feasible when the tensions ``0 <= t_i <= beta N_i`` can produce ``tau``, which
+    the quadratic criterion with tensions so bounded and very weak reserves tells (its
+    reserves stay at round-off exactly then). As the min/max solution is not unique, the
+    tensions returned are the quadratic criterion's under the optimal bound (AnyBody adds a
+    quadratic term for the same reason). Where even ``beta = 1`` is infeasible, ``beta = 1``
+    and the reserves carry the rest. Actuators of very large strength (supports) are in
+    effect unbounded.
+
+    Args:
+        R: moment arms (..., nu, nd).
+        tau: generalised forces (..., nd).
+        strength: strengths N (..., nu) or (nu,).
+        reserve: reserve strength rho (small: reserves are the infeasibility test).
+        bisections: halvings of [0, 1] (40: beta to ~1e-12).
+        iterations: interior-point iterations of each quadratic solve.
+        tol: largest reserve, relative to ``max |tau|``, that still counts as feasible (with
+            the defaults, beta agrees with a linear-programming solution to ~1e-8 relative in
+            float64; float32 resolves only a coarse test: ``reserve=0.1, tol=1e-3`` gave
+            beta within 0.3 %; so do float64 problems with actuators of very different
+            strengths, such as supports of 1e4 N: ``reserve=1e-2, tol=1e-4``).
+
+    Returns:
+        :class:`Recruitment` with ``objective`` = beta, the optimal largest activity.
+    """
+    rec = recruit(R, tau, strength, power=2.0, reserve=reserve, iterations=1)  # input checks
+    R = jnp.asarray(R)
+    nu, nd = R.shape[-2:]
+    tau = jnp.asarray(tau, R.dtype)
+    N = jnp.asarray(strength, R.dtype)
+    batch = rec.kkt.shape
+    R = jnp.broadcast_to(R, (*batch, nu, nd)).reshape(-1, nu, nd)
+    tau = jnp.broadcast_to(tau, (*batch, nd)).reshape(-1, nd)
+    N = jnp.broadcast_to(N, (*batch, nu)).reshape(-1, nu)
+    rho = jnp.broadcast_to(jnp.asarray(reserve, R.dtype), (nd,))
+    out = _minmax_batch(R, tau, N, rho, int(bisections), int(iterations), float(tol))
+    return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
+
+
+@partial(jax.jit, static_argnums=(4, 5, 6))
+def _minmax_batch(R, tau, N, rho, bisections, iterations, tol):
+    def one(x):
+        R, tau, N = x
+        scale = tol * jnp.max(jnp.abs(tau)) + jnp.finfo(R.dtype).tiny
+
+        def solve(beta):
+            return _recruit_one(R, tau, N * beta, rho, 2.0, iterations)
+
+        def feasible(beta):
+            return jnp.max(jnp.abs(solve(beta).reserve)) <= scale
+
+        def halve(_, c):
+            lo, hi = c
+            mid = 0.5 * (lo + hi)
+            ok = feasible(mid)
+            return jnp.where(ok, lo, mid), jnp.where(ok, mid, hi)
+
+        one_ = jnp.ones((), R.dtype)
+        lo, hi = jax.lax.fori_loop(0, bisections, halve, (0.0 * one_, one_))
+        r = solve(hi)
+        return Recruitment(
+            force=r.force, activity=r.force / N, reserve=r.reserve, kkt=r.kkt, objective=hi
+        )
+
+    if jax.default_backend() == "cpu":
         return jax.lax.map(one, (R, tau, N))
     return jax.vmap(one)((R, tau, N))
 

@@ -129,6 +129,43 @@ def test_cubic_criterion_matches_a_general_optimiser():
     assert float(res.kkt) < 1e-9
 
 
+def test_minmax_criterion_matches_the_linear_program_and_bounds_the_polynomial_ones():
+    from scipy.optimize import linprog
+
+    from jaxbio.muscles import recruit_minmax
+
+    rng = np.random.default_rng(5)
+    nu, nd, T = 12, 4, 3
+    R = rng.normal(0.0, 0.05, (T, nu, nd))
+    N = rng.uniform(200.0, 1500.0, nu)
+    tau = rng.normal(0.0, 20.0, (T, nd))
+    res = recruit_minmax(R, tau, N)
+    for k in range(T):
+        # min beta  s.t.  (R N)^T a = tau, 0 <= a_i <= beta
+        A = (R[k] * N[:, None]).T
+        c = np.r_[np.zeros(nu), 1.0]
+        lp = linprog(
+            c,
+            A_ub=np.hstack([np.eye(nu), -np.ones((nu, 1))]),
+            b_ub=np.zeros(nu),
+            A_eq=np.hstack([A, np.zeros((nd, 1))]),
+            b_eq=tau[k],
+            bounds=[(0, None)] * (nu + 1),
+            method="highs",
+        )
+        assert lp.status == 0
+        np.testing.assert_allclose(float(res.objective[k]), lp.x[-1], rtol=1e-6)
+        np.testing.assert_allclose(float(np.max(res.activity[k])), lp.x[-1], rtol=1e-6)
+        np.testing.assert_allclose(A @ np.asarray(res.activity[k]), tau[k], atol=1e-5)
+        # every polynomial criterion has a largest activity at least as large
+        for p in (2.0, 3.0):
+            poly = recruit(R[k], tau[k], N, power=p, reserve=1e-3, iterations=60)
+            assert float(np.max(poly.activity)) >= lp.x[-1] * (1 - 1e-6)
+    # a torque no tension can make: beta = 1 and the reserves carry the rest
+    big = recruit_minmax(R[0], 1e4 * tau[0], N)
+    assert float(big.objective) == 1.0 and float(np.abs(big.reserve).max()) > 1.0
+
+
 def test_recruitment_in_float32_and_under_jit_and_grad():
     rng = np.random.default_rng(2)
     R, tau, N = _random_problem(rng, nu=20, nd=4)

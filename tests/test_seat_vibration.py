@@ -246,6 +246,14 @@ def test_recruitment_balances_the_body_and_is_mirror_symmetric(skel, cycle):
     assert 0.3 < s["head_acceleration_peak_g"] < 1.0
 
 
+def test_minmax_recruitment_lowers_the_largest_activity(skel, cycle):
+    cfg, poly = cycle
+    mm = sv.analyse(skel, {**cfg, "recruitment": {**cfg["recruitment"], "criterion": "minmax"}})
+    assert mm.balanced
+    assert np.all(mm.activity_envelope <= poly.activity_envelope + 1e-3)
+    assert np.max(mm.activity_envelope) < np.max(poly.activity_envelope) - 0.02
+
+
 def test_static_upright_is_symmetric_and_the_lumbar_joint_carries_the_upper_body(skel, cycle):
     cfg, _ = cycle
     res = sv.analyse(skel, cfg, amplitude=0.0, armrests=False)

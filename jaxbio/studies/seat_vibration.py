@@ -59,6 +59,7 @@ from ..muscles import (
     joint_actuators,
     point_wrenches,
     recruit,
+    recruit_minmax,
     subtree_wrenches,
 )
 
@@ -265,6 +266,12 @@ SCHEMA = Table(
         ),
         "recruitment": Table(
             {
+                "criterion": _opt(
+                    str,
+                    "polynomial",
+                    "recruitment criterion: sum (f/N)^p, or min/max (the limit p -> infinity)",
+                    choices=("polynomial", "minmax"),
+                ),
                 "power": _opt(float, 3.0, "degree p of the criterion sum (f/N)^p", minimum=2.0),
                 "muscle_strength_scale": _opt(
                     float, 1.0, "factor on the trunk muscle strengths", positive=True
@@ -769,9 +776,17 @@ def analyse(
     n_sup = 4 * sum(len(v) for v in used.values())
     say(
         f"recruitment: {mus.n + len(Nj) + n_sup} actuators ({mus.n} muscles, {len(Nj)} joint, "
-        f"{n_sup} support) on {skel.nv} coordinates, p = {rc['power']:g}"
+        f"{n_sup} support) on {skel.nv} coordinates, "
+        + ("min/max criterion" if rc["criterion"] == "minmax" else f"p = {rc['power']:g}")
     )
-    rec = recruit(R, tau, N, power=rc["power"], reserve=rc["reserve"], iterations=rc["iterations"])
+    if rc["criterion"] == "minmax":
+        # supports of strength 1e4 make the feasibility test ill-conditioned with the default
+        # reserves of 1e-4: 1e-2 with a test at 1e-4 of max |tau| resolves it
+        rec = recruit_minmax(R, tau, N, reserve=1e-2, tol=1e-4, iterations=rc["iterations"])
+    else:
+        rec = recruit(
+            R, tau, N, power=rc["power"], reserve=rc["reserve"], iterations=rc["iterations"]
+        )
     force, act, reserve = (np.asarray(x) for x in (rec.force, rec.activity, rec.reserve))
     if not np.all(np.isfinite(force)):
         raise FloatingPointError("recruitment returned non-finite forces")
