@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import templates
-from ..config import REQUIRED, Option, StudyConfig, Table
+from ..config import Option, StudyConfig, Table
 from ..dynamics import inverse_dynamics
 from ..kinematics import forward_kinematics
 from ..muscles import (
@@ -62,6 +62,7 @@ from ..muscles import (
     recruit_minmax,
     subtree_wrenches,
 )
+from ._common import json_default, study_table, subject_table
 
 __all__ = [
     "PAPER",
@@ -171,22 +172,8 @@ def _shares(v):
 
 SCHEMA = Table(
     {
-        "study": Table(
-            {
-                "kind": _opt(str, "seat_vibration", "study kind", choices=("seat_vibration",)),
-                "name": _opt(str, "lateral whole-body vibration", "title used in outputs"),
-            },
-            required=True,
-        ),
-        "subject": Table(
-            {
-                "mass_kg": _opt(float, REQUIRED, "body mass [kg]", positive=True),
-                "stature_m": _opt(float, REQUIRED, "body height [m]", positive=True),
-                "sex": _opt(str, "male", "selects de Leva's table", choices=("male", "female")),
-            },
-            doc="the subject (body mass, stature, sex)",
-            required=True,
-        ),
+        "study": study_table("seat_vibration", "lateral whole-body vibration"),
+        "subject": subject_table(),
         "posture": Table(
             {
                 "hip_flexion_deg": _opt(float, 90.0, "hip flexion [deg]"),
@@ -984,14 +971,6 @@ def _figure(main: VibrationResults, other: VibrationResults | None, title: str, 
     _save(fig, Path(path), dpi)
 
 
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def run(config: StudyConfig, out_dir: Path, progress: Callable[[str], None] | None = None) -> dict:
     """Run the configured study and write its outputs into ``out_dir`` (an empty folder).
 
@@ -1049,7 +1028,7 @@ def run(config: StudyConfig, out_dir: Path, progress: Callable[[str], None] | No
     if o["figures"]:
         _figure(main, other, cfg["study"]["name"], out_dir / "vibration.png", o["dpi"])
     summary["elapsed_s"] = _time.perf_counter() - t0
-    _write_text(out_dir / "summary.json", json.dumps(summary, indent=1, default=_json_default))
+    _write_text(out_dir / "summary.json", json.dumps(summary, indent=1, default=json_default))
     return summary
 
 

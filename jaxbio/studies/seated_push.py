@@ -45,11 +45,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import forceplates, signals, templates
-from ..config import REQUIRED, Option, StudyConfig, Table
+from ..config import Option, StudyConfig, Table
 from ..dynamics import inverse_dynamics
 from ..loads import ExternalLoads
 from ..skeleton import Skeleton
 from ..trials import PlateRecord, Trial
+from ._common import json_default, study_table, subject_table
 
 __all__ = [
     "PAPER",
@@ -1195,22 +1196,8 @@ def _window(v):
 
 SCHEMA = Table(
     {
-        "study": Table(
-            {
-                "kind": _opt(str, "seated_push", "study kind", choices=("seated_push",)),
-                "name": _opt(str, "seated maximal ramp pushing", "title used in outputs"),
-            },
-            required=True,
-        ),
-        "subject": Table(
-            {
-                "mass_kg": _opt(float, REQUIRED, "body mass [kg]", positive=True),
-                "stature_m": _opt(float, REQUIRED, "body height [m]", positive=True),
-                "sex": _opt(str, "male", "selects de Leva's table", choices=("male", "female")),
-            },
-            doc="the subject (body mass, stature, sex)",
-            required=True,
-        ),
+        "study": study_table("seated_push", "seated maximal ramp pushing"),
+        "subject": subject_table(),
         "model": Table(
             {
                 "template": _opt(
@@ -1639,7 +1626,7 @@ def write_outputs(
 
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".summary.", suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
-        json.dump(summary, fh, indent=2, default=_json_default)
+        json.dump(summary, fh, indent=2, default=json_default)
         fh.write("\n")
     os.replace(tmp, p)
     out.append(p)
@@ -1659,14 +1646,6 @@ def write_outputs(
             )
             out.append(p)
     return out
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def results_table(summary: dict) -> str:
