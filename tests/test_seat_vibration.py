@@ -352,6 +352,15 @@ def test_config_errors_are_named():
         _cfg("seat.armrest=true")
 
 
+def test_a_missing_motion_file_is_a_config_error(skel, tmp_path):
+    cfg = _cfg('vibration.source="file"')
+    with pytest.raises(ConfigError, match="vibration.path"):
+        sv.analyse(skel, cfg)
+    cfg = _cfg('vibration.source="file"', 'vibration.path="nowhere.csv"')
+    with pytest.raises(ConfigError, match="not found"):
+        sv.analyse(skel, cfg, base_dir=tmp_path)
+
+
 def test_run_writes_the_outputs(tmp_path, skel):
     from jaxbio.studies import atomic_output_dir
 

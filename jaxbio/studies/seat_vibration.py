@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import templates
-from ..config import Option, StudyConfig, Table
+from ..config import ConfigError, Option, StudyConfig, Table
 from ..dynamics import inverse_dynamics
 from ..kinematics import forward_kinematics
 from ..muscles import (
@@ -678,12 +678,15 @@ def analyse(
     vib, rc = cfg["vibration"], cfg["recruitment"]
     if vib["source"] == "file":
         if not vib["path"]:
-            raise ValueError("`vibration.path`: a CSV file is needed when source = 'file'")
+            raise ConfigError(["`vibration.path`: a CSV file is needed when source = 'file'"])
         p = Path(vib["path"])
         p = p if p.is_absolute() or base_dir is None else Path(base_dir) / p
-        t, *angle = recorded_rocking(
-            p, vib["rate_hz"], cutoff_hz=vib["cutoff_hz"], column=vib["angle_column"]
-        )
+        try:
+            t, *angle = recorded_rocking(
+                p, vib["rate_hz"], cutoff_hz=vib["cutoff_hz"], column=vib["angle_column"]
+            )
+        except (OSError, ValueError) as e:
+            raise ConfigError([f"`vibration.path`: {e}"]) from None
         A = float(np.max(np.abs(angle[0])))
         if amplitude is not None:  # a scaled copy of the recording (0: at rest)
             angle = [x * (amplitude / A if A > 0 else 0.0) for x in angle]
