@@ -459,6 +459,13 @@ def recruit(
         raise ValueError(
             f"`power` must be >= 2 (a convex, twice differentiable criterion), got {power}"
         )
+    R, tau, N, rho, batch = _recruit_inputs(R, tau, strength, reserve)
+    out = _recruit_batch(R, tau, N, rho, float(power), int(iterations))
+    return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
+
+
+def _recruit_inputs(R, tau, strength, reserve):
+    """Checked, broadcast and flattened inputs of the recruitment solvers, and the batch shape."""
     R = jnp.asarray(R)
     tau = jnp.asarray(tau, R.dtype)
     N = jnp.asarray(strength, R.dtype)
@@ -483,8 +490,7 @@ def recruit(
     R = jnp.broadcast_to(R, (*batch, nu, nd)).reshape(-1, nu, nd)
     tau = jnp.broadcast_to(tau, (*batch, nd)).reshape(-1, nd)
     N = jnp.broadcast_to(N, (*batch, nu)).reshape(-1, nu)
-    out = _recruit_batch(R, tau, N, rho, float(power), int(iterations))
-    return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
+    return R, tau, N, rho, batch
 
 
 @partial(jax.jit, static_argnums=(4, 5))
@@ -536,16 +542,7 @@ def recruit_minmax(
     Returns:
         :class:`Recruitment` with ``objective`` = beta, the optimal largest activity.
     """
-    rec = recruit(R, tau, strength, power=2.0, reserve=reserve, iterations=1)  # input checks
-    R = jnp.asarray(R)
-    nu, nd = R.shape[-2:]
-    tau = jnp.asarray(tau, R.dtype)
-    N = jnp.asarray(strength, R.dtype)
-    batch = rec.kkt.shape
-    R = jnp.broadcast_to(R, (*batch, nu, nd)).reshape(-1, nu, nd)
-    tau = jnp.broadcast_to(tau, (*batch, nd)).reshape(-1, nd)
-    N = jnp.broadcast_to(N, (*batch, nu)).reshape(-1, nu)
-    rho = jnp.broadcast_to(jnp.asarray(reserve, R.dtype), (nd,))
+    R, tau, N, rho, batch = _recruit_inputs(R, tau, strength, reserve)
     out = _minmax_batch(R, tau, N, rho, int(bisections), int(iterations), float(tol))
     return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
 
@@ -747,11 +744,11 @@ class LineMuscles(eqx.Module):
         i = np.nonzero(own[:-1] == own[1:])[0]
         return i, i + 1, own[i]
 
-    def points(self, skel, q, qd=None):
+    def points(self, skel, q, qd=None, *, kin=None):
         """World positions (npoint, 3) of the path points (and velocities when ``qd``)."""
         from .kinematics import forward_kinematics
 
-        kin = forward_kinematics(skel, q, qd)
+        kin = forward_kinematics(skel, q, qd) if kin is None else kin
         b = np.asarray(self.point_body)
         rel = jnp.einsum("pij,pj->pi", kin.rotation[b], self.point_pos.astype(kin.position.dtype))
         x = kin.position[b] + rel
@@ -791,12 +788,13 @@ class LineMuscles(eqx.Module):
         from .kinematics import forward_kinematics
 
         i, j, m = self._links()
-        x = self.points(skel, q)
+        kin = forward_kinematics(skel, q)
+        x = self.points(skel, q, kin=kin)
         d = x[j] - x[i]
         u = d / jnp.linalg.norm(d, axis=1, keepdims=True)
         f = tension[m][:, None] * u  # on point i (towards j); -f on point j
         pf = jnp.zeros_like(x).at[i].add(f).at[j].add(-f)
-        return point_wrenches(skel, q, self.point_body, x, pf, kin=forward_kinematics(skel, q))
+        return point_wrenches(skel, q, self.point_body, x, pf, kin=kin)
 
 
 def point_wrenches(skel, q, bodies, x, f, *, kin=None):

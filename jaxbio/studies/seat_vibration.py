@@ -748,9 +748,8 @@ def analyse(
         # a support the set-up lacks keeps its actuators with zero moment arms: they carry
         # nothing, and every set-up shares one compiled recruitment
         idx = [keys.index((g, body, tuple(p))) for body, p in all_groups[g]]
-        on = np.array(
-            [(body, tuple(p)) in [(b, tuple(x)) for b, x in used[g]] for body, p in all_groups[g]]
-        )
+        present = {(b, tuple(x)) for b, x in used[g]}
+        on = np.array([(body, tuple(p)) in present for body, p in all_groups[g]])
         mu = 0.0 if g == "elbows" else seat["friction"]
         D = _pyramid_np(normals[g], mu)  # (T, 4, 3)
         Rc = np.einsum("tej,tpjv->tpev", D, Jp[:, idx]) * on[None, :, None, None]
