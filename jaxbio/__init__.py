@@ -1,6 +1,6 @@
 """jaxbio: differentiable biomechanics of the human body in JAX."""
 
-from . import anthropometry, forceplates, signals
+from . import anthropometry, forceplates, natural, signals
 from ._xla import compiler_options
 from .dynamics import (
     InverseDynamicsResult,
@@ -46,6 +46,7 @@ __all__ = [
     "read_c3d",
     "anthropometry",
     "forceplates",
+    "natural",
     "signals",
     "marker_jacobian",
     "marker_velocity_jacobian",

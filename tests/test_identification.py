@@ -475,7 +475,9 @@ def test_nan_gives_diverged_status(mini, recovery):
         )
 
 
-@pytest.mark.parametrize("optimiser", [None, "adam"], ids=["lm", "adam"])
+@pytest.mark.parametrize(
+    "optimiser", [pytest.param(None, marks=pytest.mark.slow), "adam"], ids=["lm", "adam"]
+)
 def test_checkpoint_resume_reproduces(mini, recovery, tmp_path, optimiser):
     _, trials = recovery
     batch, pm, th0 = _dyn_setup(mini, trials[:1])
@@ -571,6 +573,7 @@ def test_synthetic_trials_are_consistent(mini):
             )
 
 
+@pytest.mark.slow
 def test_ml_shape_follows_the_vertical_force(mini):
     rng = np.random.default_rng(11)
     tr = _consistent_trial(mini, rng, T=60)
@@ -611,6 +614,7 @@ def test_prior_conflicts_are_flagged(mini):
     assert "prior_z" not in rows[3]
 
 
+@pytest.mark.slow
 def test_mass_transfer_across_a_joint_is_invisible_to_linear_momentum(mini):
     """With CoMs free, moving mass d from a child to its parent at the joint centre (the
     parent's first moment gains d times the joint position) leaves the whole-body CoM and the

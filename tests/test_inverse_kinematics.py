@@ -151,7 +151,7 @@ def test_tangent_jacobian_equals_velocity_recursion():
 # exact recovery
 
 
-@pytest.mark.parametrize("warm", [True, False])
+@pytest.mark.parametrize("warm", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_recovers_known_q_from_noise_free_markers(warm):
     skel = leg()
     q_true = random_q3d(np.random.default_rng(3), N3D, smooth=warm)
@@ -372,6 +372,7 @@ def test_nonconverged_frames_raise_with_throw():
 # how well the markers determine each coordinate
 
 
+@pytest.mark.slow
 def test_coordinate_sd_matches_the_spread_of_solutions_under_marker_noise():
     """Monte Carlo: one pose, 400 noisy copies of its markers (unequal weights), each solved
     on its own; the spread of the solutions is the predicted standard deviation."""

@@ -151,6 +151,7 @@ def test_float32_smoke(bench_models):
         assert rel_err(getattr(got, field), getattr(lev, field)) < 1e-5, field
 
 
+@pytest.mark.slow
 def test_gradient_matches_levels():
     m = _model(TREE_FLYER_XML)
     skel = jaxbio.load_mjcf(m, warn=False)
