@@ -180,3 +180,22 @@ def test_bad_inputs_name_the_argument(skel):
         natural.inverse_dynamics(skel, q, jnp.zeros(3), v)
     with pytest.raises(ValueError, match="`q` must have shape"):
         natural.coordinates(skel, q[:-1])
+
+
+@pytest.mark.slow
+def test_somersault_experiment_engines_agree(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "somersault_natural.py"
+    spec = importlib.util.spec_from_file_location("somersault_natural", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "out"
+    assert mod.main(["--out", str(out), "--no-plot", "--rate", "50"]) == 0
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert max(summary["agreement_with_rnea_relative"].values()) < 1e-9
+    assert summary["max_constraint_residual"] < 1e-12
+    assert (out / "timeseries.csv").stat().st_size > 0
