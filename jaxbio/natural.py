@@ -34,8 +34,10 @@ constraint system, so the generalised joint force is ``tau = Phi_q^T lambda`` (i
 coordinates, through :func:`jaxbio.inverse_kinematics.retract`), and the reaction of a joint
 is the wrench that its six multipliers exert on the child.
 
-Cost: ``Phi_x`` is a dense (12 nbody)^2 matrix, factorised once per frame; this engine is a
-reference and a modelling tool, not the fast path (use :func:`jaxbio.inverse_dynamics`).
+Cost: ``Phi_x`` is block lower-triangular in tree order (a body's rows involve only its own
+and its parent's coordinates), so every solve runs level by level over the tree with 12 x 12
+blocks, O(nbody) work per frame. This engine is a reference and a modelling tool; the fast
+path is :func:`jaxbio.inverse_dynamics`.
 """
 
 import dataclasses
@@ -177,36 +179,99 @@ def _joint_transforms(skel: Skeleton, q, dtype):
     return jnp.stack(R), jnp.stack(t)
 
 
+def _body_rows(x_i, x_p, A_i, b_i):
+    """The 12 constraint rows of one body from its coordinates and its parent's (4, 3)."""
+    p, E = x_i[0], x_i[1:4]  # E rows: the body axes u, v, w
+    # axes and origin that the joints carry the body to: R_t = R_par A, p_t = p_par + R_par b
+    Et = A_i.T @ x_p[1:4]
+    pt = x_p[0] + b_i @ x_p[1:4]
+    G = E @ E.T
+    return jnp.concatenate(
+        [
+            jnp.stack(
+                [
+                    0.5 * (G[0, 0] - 1.0),
+                    0.5 * (G[1, 1] - 1.0),
+                    0.5 * (G[2, 2] - 1.0),
+                    G[0, 1],
+                    G[0, 2],
+                    G[1, 2],
+                ]
+            ),
+            p - pt,
+            jnp.stack([E[2] @ Et[1], E[0] @ Et[2], E[1] @ Et[0]]),
+        ]
+    )
+
+
+def _parents_x(skel: Skeleton, x):
+    """Each body's parent coordinates (the world frame's for a root), (nbody, 4, 3)."""
+    world = jnp.concatenate([jnp.zeros((1, 3), x.dtype), jnp.eye(3, dtype=x.dtype)])[None]
+    return jnp.concatenate([world, x])[np.asarray(skel.parent) + 1]
+
+
 def _phi(skel: Skeleton, x, A, b):
     """Constraint rows (nbody, 12) from natural coordinates and relative poses."""
     dtype = x.dtype
-    p, E = x[:, 0], x[:, 1:4]  # E rows: the body axes u, v, w
-    world = jnp.concatenate([jnp.zeros((1, 3), dtype), jnp.eye(3, dtype=dtype)])[None]
-    xp = jnp.concatenate([world, x])[np.asarray(skel.parent) + 1]
-    # axes and origin that the joints carry each body to: R_t = R_par A, p_t = p_par + R_par b
-    Et = jnp.einsum("bmk,bmc->bkc", A.astype(dtype), xp[:, 1:4])
-    pt = xp[:, 0] + jnp.einsum("bm,bmc->bc", b.astype(dtype), xp[:, 1:4])
-    G = jnp.einsum("bic,bjc->bij", E, E)
-    rigid = jnp.stack(
-        [
-            0.5 * (G[:, 0, 0] - 1.0),
-            0.5 * (G[:, 1, 1] - 1.0),
-            0.5 * (G[:, 2, 2] - 1.0),
-            G[:, 0, 1],
-            G[:, 0, 2],
-            G[:, 1, 2],
-        ],
-        axis=1,
-    )
-    rot = jnp.stack(
-        [
-            jnp.sum(E[:, 2] * Et[:, 1], -1),
-            jnp.sum(E[:, 0] * Et[:, 2], -1),
-            jnp.sum(E[:, 1] * Et[:, 0], -1),
-        ],
-        axis=1,
-    )
-    return jnp.concatenate([rigid, p - pt, rot], axis=1)
+    return jax.vmap(_body_rows)(x, _parents_x(skel, x), A.astype(dtype), b.astype(dtype))
+
+
+class _Blocks(eqx.Module):
+    """``Phi_x`` by blocks: it is block lower-triangular in tree order.
+
+    The rows of body i depend only on its own coordinates (``D_i``, 12 x 12) and on its
+    parent's (``P_i``), so ``Phi_x y = r`` is solved root to leaves and ``Phi_x^T l = s``
+    leaves to root, one tree level at a time: O(nbody) work, like a recursive algorithm.
+    """
+
+    D_inv: Array  # (nbody, 12, 12)
+    D: Array
+    P: Array  # zero for roots
+
+
+def _blocks(skel: Skeleton, x, A, b) -> _Blocks:
+    dtype = x.dtype
+    xp = _parents_x(skel, x)
+    args = (x, xp, A.astype(dtype), b.astype(dtype))
+    D = jax.vmap(jax.jacfwd(_body_rows, argnums=0))(*args).reshape(skel.nbody, 12, 12)
+    P = jax.vmap(jax.jacfwd(_body_rows, argnums=1))(*args).reshape(skel.nbody, 12, 12)
+    root = np.asarray(skel.parent) < 0
+    P = jnp.where(root[:, None, None], 0.0, P)
+    return _Blocks(jnp.linalg.inv(D), D, P)
+
+
+def _levels(skel: Skeleton) -> list[np.ndarray]:
+    """Body indices grouped by depth in the tree (roots first)."""
+    depth = []
+    for k in skel.parent:
+        depth.append(0 if k < 0 else depth[k] + 1)
+    depth = np.asarray(depth)
+    return [np.nonzero(depth == d)[0] for d in range(int(depth.max()) + 1)] if depth.size else []
+
+
+def _solve(skel: Skeleton, B: _Blocks, r):
+    """``y`` with ``Phi_x y = r`` (both (nbody, 12)), root to leaves."""
+    y = jnp.zeros_like(r)
+    par = np.maximum(np.asarray(skel.parent), 0)
+    for idx in _levels(skel):
+        rhs = r[idx] - jnp.einsum("bij,bj->bi", B.P[idx], y[par[idx]])
+        y = y.at[idx].set(jnp.einsum("bij,bj->bi", B.D_inv[idx], rhs))
+    return y
+
+
+def _solve_transposed(skel: Skeleton, B: _Blocks, s):
+    """``l`` with ``Phi_x^T l = s`` (both (nbody, 12)), leaves to root."""
+    lam = jnp.zeros_like(s)
+    acc = jnp.zeros_like(s)  # what the children's rows put on each body's columns
+    par = np.maximum(np.asarray(skel.parent), 0)
+    root = np.asarray(skel.parent) < 0
+    for idx in reversed(_levels(skel)):
+        li = jnp.einsum("bji,bj->bi", B.D_inv[idx], s[idx] - acc[idx])
+        lam = lam.at[idx].set(li)
+        up = jnp.einsum("bji,bj->bi", B.P[idx], li)
+        up = jnp.where(root[idx][:, None], 0.0, up)
+        acc = acc.at[par[idx]].add(up)
+    return lam
 
 
 def constraints(
@@ -239,7 +304,16 @@ def _constraints(skel, x, q):
 def constraint_jacobian(
     skel: Skeleton, x: Float[Array, "nbody 4 3"], q: Float[Array, " nq"]
 ) -> Float[Array, "n n"]:
-    """``Phi_x``: the square (12 nbody, 12 nbody) Jacobian of :func:`constraints` in ``x``."""
+    """``Phi_x``: the square (12 nbody, 12 nbody) Jacobian of :func:`constraints` in ``x``.
+
+    Dense, by autodiff (for inspection and tests); the solvers use its tree-ordered blocks.
+    """
+    check_q(skel, q)
+    return _constraint_jacobian(skel, jnp.asarray(x), q)
+
+
+@_jit
+def _constraint_jacobian(skel, x, q):
     A, b = relative_poses(skel, q)
     return jax.jacfwd(lambda xf: _phi(skel, xf.reshape(x.shape), A, b).reshape(-1))(
         jnp.reshape(x, -1)
@@ -254,8 +328,10 @@ def solve_positions(
 ) -> Float[Array, "nbody 4 3"]:
     """Natural coordinates that satisfy the constraints for ``q``, by Newton-Raphson.
 
-    Each step solves the least-squares normal equations of the paper's eq. 3,
-    ``(Phi_x^T Phi_x) dx = -Phi_x^T Phi``. The constraints are quadratic, so from a guess near
+    The paper's eq. 3 is the least-squares step ``(Phi_x^T Phi_x) dx = -Phi_x^T Phi`` of an
+    over-determined set; here ``Phi_x`` is square and block-triangular, so the step is
+    ``Phi_x dx = -Phi``, solved body by body from the root. The constraints are quadratic, so
+    from a guess near
     the solution (the previous frame of a trajectory, say) a few steps reach round-off; like
     any dot-product constraint set they have other, mirrored solutions, so a guess far from
     the pose (e.g. a body turned by more than a right angle) may converge to one of those.
@@ -283,15 +359,12 @@ def _solve_positions(skel, q, guess, iterations):
     A, b = relative_poses(skel, q)
     shape = (skel.nbody, 4, 3)
 
-    def phi(xf):
-        return _phi(skel, xf.reshape(shape), A, b).reshape(-1)
+    def step(_, x):
+        B = _blocks(skel, x, A, b)
+        dx = _solve(skel, B, _phi(skel, x, A, b))
+        return x - dx.reshape(shape)
 
-    def step(_, xf):
-        J = jax.jacfwd(phi)(xf)
-        return xf - jnp.linalg.solve(J.T @ J, J.T @ phi(xf))
-
-    xf = jax.lax.fori_loop(0, iterations, step, x0.reshape(-1))
-    return xf.reshape(shape)
+    return jax.lax.fori_loop(0, iterations, step, x0.reshape(shape))
 
 
 def solve_motion(
@@ -330,28 +403,25 @@ def solve_motion(
 
 @_jit
 def _motion(skel, x, q, qd, qdd):
-    xf = x.reshape(-1)
-    dtype = xf.dtype
-    A, b = relative_poses(skel, q)
-    Jx = jax.jacfwd(lambda y: _phi(skel, y.reshape(x.shape), A, b).reshape(-1))(xf)
-    zero_v = jnp.zeros(skel.nv, dtype)
+    dtype = x.dtype
     shape = (skel.nbody, 4, 3)
+    A, b = relative_poses(skel, q)
+    B = _blocks(skel, x, A, b)
+    zero_v = jnp.zeros(skel.nv, dtype)
 
-    def phi(xf, q):
+    def phi(x, q):
         A, b = relative_poses(skel, q)
-        return _phi(skel, xf.reshape(shape), A, b).reshape(-1)
+        return _phi(skel, x, A, b)
 
-    Jq = jax.jacfwd(lambda dv: phi(xf, retract(skel, q, dv)))(zero_v)
-    lu = jax.scipy.linalg.lu_factor(Jx)
-    xdf = -jax.scipy.linalg.lu_solve(lu, Jq @ qd)
+    Jq = jax.jacfwd(lambda dv: phi(x, retract(skel, q, dv)))(zero_v)  # (nbody, 12, nv)
+    xd = -_solve(skel, B, Jq @ qd).reshape(shape)
 
     def along(t):
-        return phi(xf + t * xdf, retract(skel, q, t * qd))
+        return phi(x + t * xd, retract(skel, q, t * qd))
 
-    t0 = jnp.zeros((), dtype)
-    gamma = jax.jacfwd(jax.jacfwd(along))(t0)
-    xddf = -jax.scipy.linalg.lu_solve(lu, Jq @ qdd + gamma)
-    return xdf.reshape(shape), xddf.reshape(shape), (Jx, lu), Jq
+    gamma = jax.jacfwd(jax.jacfwd(along))(jnp.zeros((), dtype))
+    xdd = -_solve(skel, B, Jq @ qdd + gamma).reshape(shape)
+    return xd, xdd, B, Jq
 
 
 def mass_matrix(skel: Skeleton) -> Float[Array, "n n"]:
@@ -360,23 +430,22 @@ def mass_matrix(skel: Skeleton) -> Float[Array, "n n"]:
     Per body ``[[m, m c^T], [m c, J]] (x) I3``, ``J = tr(I)/2 E - I + m c c^T`` the second
     moments of mass about the body origin (``I`` the inertia about the CoM, body frame).
     """
-    return jax.scipy.linalg.block_diag(*_mass_blocks(skel))
+    Mbar = _mass_blocks(skel)
+    eye3 = jnp.eye(3, dtype=Mbar.dtype)
+    return jax.scipy.linalg.block_diag(*[jnp.kron(Mbar[i], eye3) for i in range(skel.nbody)])
 
 
-def _mass_blocks(skel: Skeleton):
-    m = skel.mass
-    c = skel.com
+def _mass_blocks(skel: Skeleton, dtype=None):
+    """Per body the 4 x 4 factor ``[[m, m c^T], [m c, J]]`` of its mass matrix (nbody, 4, 4)."""
+    m = skel.mass if dtype is None else skel.mass.astype(dtype)
+    c = skel.com.astype(m.dtype)
+    inertia = skel.inertia.astype(m.dtype)
     eye3 = jnp.eye(3, dtype=m.dtype)
-    tr = jnp.trace(skel.inertia, axis1=-2, axis2=-1)
-    J = (
-        0.5 * tr[:, None, None] * eye3
-        - skel.inertia
-        + m[:, None, None] * c[:, :, None] * c[:, None, :]
-    )
+    tr = jnp.trace(inertia, axis1=-2, axis2=-1)
+    J = 0.5 * tr[:, None, None] * eye3 - inertia + m[:, None, None] * c[:, :, None] * c[:, None, :]
     top = jnp.concatenate([m[:, None, None], (m[:, None] * c)[:, None, :]], axis=2)
     bottom = jnp.concatenate([(m[:, None] * c)[:, :, None], J], axis=2)
-    Mbar = jnp.concatenate([top, bottom], axis=1)  # (nbody, 4, 4)
-    return [jnp.kron(Mbar[i], eye3) for i in range(skel.nbody)]
+    return jnp.concatenate([top, bottom], axis=1)
 
 
 def generalized_forces(
@@ -474,24 +543,21 @@ def inverse_dynamics(
 def _inverse_dynamics(skel, q, qd, qdd, loads, guess, iterations):
     x = _solve_positions(skel, q, guess, iterations)
     residual = jnp.max(jnp.abs(_constraints(skel, x, q)))
-    xd, xdd, (Jx, lu), Jq = _motion(skel, x, q, qd, qdd)
-    M = mass_matrix(skel).astype(x.dtype)
-    Q = generalized_forces(skel, x, loads).reshape(-1)
-    lam = jax.scipy.linalg.lu_solve(lu, Q - M @ xdd.reshape(-1), trans=1)
-    tau = Jq.T @ lam
+    xd, xdd, B, Jq = _motion(skel, x, q, qd, qdd)
+    Mbar = _mass_blocks(skel, x.dtype)
+    inertial = jnp.einsum("bij,bjc->bic", Mbar, xdd)  # M xdd, block-diagonal
+    Q = generalized_forces(skel, x, loads)
+    lam = _solve_transposed(skel, B, (Q - inertial).reshape(skel.nbody, NCOORD))
+    tau = jnp.einsum("brv,br->v", Jq, lam)
     # the reaction on body i: what the six joint rows of i exert on i's own coordinates
-    nb = skel.nbody
-    blocks = Jx.reshape(nb, NCOORD, nb, NCOORD)
-    own = blocks[jnp.arange(nb), 6:, jnp.arange(nb), :]  # (nbody, 6, 12)
-    lam_b = lam.reshape(nb, NCOORD)
-    G = -jnp.einsum("brc,br->bc", own, lam_b[:, 6:]).reshape(nb, 4, 3)
+    G = -jnp.einsum("brc,br->bc", B.D[:, 6:], lam[:, 6:]).reshape(skel.nbody, 4, 3)
     force, moment = body_wrench(x, G)
     return NaturalResult(
         tau=tau,
         joint_force=force,
         joint_moment=moment,
         body_position=x[:, 0],
-        multipliers=lam_b,
+        multipliers=lam,
         x=x,
         xd=xd,
         xdd=xdd,

@@ -62,17 +62,26 @@ def _loads(skel, rng):
     )
 
 
-def test_agrees_with_recursive_newton_euler(skel):
-    # two random frames with external loads, the natural engine vmapped over them
+@pytest.fixture(scope="module")
+def frames(skel):
+    """Two random frames with external loads, the natural engine vmapped over them."""
     rng = np.random.default_rng(0)
     states = [_state(skel, rng) for _ in range(2)]
     q, qd, qdd = (jnp.stack(s) for s in zip(*states, strict=True))
     loads = jax.tree.map(lambda *a: jnp.stack(a), *[_loads(skel, rng) for _ in range(2)])
     res = jax.vmap(natural.inverse_dynamics, in_axes=(None, 0, 0, 0, 0))(skel, q, qd, qdd, loads)
+    return q, qd, qdd, loads, res
+
+
+def _frame(tree, k):
+    return jax.tree.map(lambda a: a[k], tree)
+
+
+def test_agrees_with_recursive_newton_euler(skel, frames):
+    q, qd, qdd, loads, res = frames
     assert float(res.constraint_residual.max()) < 1e-12
     for k in range(2):
-        one = jax.tree.map(lambda a, k=k: a[k], loads)
-        ref = jaxbio.inverse_dynamics(skel, q[k], qd[k], qdd[k], one)
+        ref = jaxbio.inverse_dynamics(skel, q[k], qd[k], qdd[k], _frame(loads, k))
         for name in ("tau", "joint_force", "joint_moment", "body_position"):
             a, b = np.asarray(getattr(res, name)[k]), np.asarray(getattr(ref, name))
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * np.abs(b).max(), err_msg=name)
@@ -109,52 +118,66 @@ def test_newton_raphson_converges_from_a_perturbed_guess(skel):
     assert float(jnp.abs(natural.constraints(skel, x, q)).max()) < 1e-14
 
 
-def test_velocities_and_accelerations_are_time_derivatives(skel):
-    rng = np.random.default_rng(3)
-    q, qd, qdd = _state(skel, rng)
+def test_tree_ordered_solves_invert_the_dense_constraint_jacobian(skel):
+    rng = np.random.default_rng(8)
+    q, _, _ = _state(skel, rng)
     x = natural.coordinates(skel, q)
-    xd, xdd = natural.solve_motion(skel, x, q, qd, qdd)
+    J = natural.constraint_jacobian(skel, x, q)  # dense, by autodiff of the constraints
+    assert abs(np.linalg.det(np.asarray(J))) > 1e-12
+    r = jnp.asarray(rng.normal(size=(skel.nbody, 12)))
 
-    def at(t):
-        return natural.coordinates(skel, retract(skel, q, t * qd + 0.5 * t * t * qdd))
+    @jax.jit
+    def solves(x, q, r):
+        B = natural._blocks(skel, x, *natural.relative_poses(skel, q))
+        return natural._solve(skel, B, r), natural._solve_transposed(skel, B, r)
 
+    y, lam = solves(x, q, r)
+    np.testing.assert_allclose(J @ y.reshape(-1), r.reshape(-1), atol=1e-11)
+    np.testing.assert_allclose(J.T @ lam.reshape(-1), r.reshape(-1), atol=1e-11)
+
+
+def test_velocities_and_accelerations_are_time_derivatives(skel, frames):
+    q, qd, qdd, _, res = frames
+    coords = jax.jit(lambda qq: natural.coordinates(skel, qq))
     h = 1e-4
-    xp, xm = at(h), at(-h)
-    np.testing.assert_allclose(xd, (xp - xm) / (2 * h), atol=1e-7)
-    np.testing.assert_allclose(xdd, (xp - 2 * x + xm) / h**2, atol=2e-5)
+    for k in range(2):
+
+        def at(t, k=k):
+            return coords(retract(skel, q[k], t * qd[k] + 0.5 * t * t * qdd[k]))
+
+        x, xp, xm = at(0.0), at(h), at(-h)
+        np.testing.assert_allclose(res.x[k], x, atol=1e-12)
+        np.testing.assert_allclose(res.xd[k], (xp - xm) / (2 * h), atol=1e-7)
+        np.testing.assert_allclose(res.xdd[k], (xp - 2 * x + xm) / h**2, atol=2e-5)
 
 
-def test_constant_mass_matrix_gives_the_kinetic_energy(skel):
-    rng = np.random.default_rng(4)
-    q, qd, qdd = _state(skel, rng)
-    x = natural.coordinates(skel, q)
-    xd, _ = natural.solve_motion(skel, x, q, qd, qdd)
-    M = natural.mass_matrix(skel)
+def test_constant_mass_matrix_gives_the_kinetic_energy(skel, frames):
+    q, qd, _, _, res = frames
+    M = jax.jit(lambda: natural.mass_matrix(skel))()
     np.testing.assert_allclose(M, M.T, atol=1e-15)
-    ke_natural = 0.5 * xd.reshape(-1) @ M @ xd.reshape(-1)
-    ke_joint = 0.5 * qd @ jaxbio.mass_matrix(skel, q) @ qd
-    np.testing.assert_allclose(ke_natural, ke_joint, rtol=1e-12)
+    joint_mass = jax.jit(jax.vmap(lambda qq: jaxbio.mass_matrix(skel, qq)))(q)
+    for k in range(2):
+        xd = res.xd[k].reshape(-1)
+        ke_joint = 0.5 * qd[k] @ joint_mass[k] @ qd[k]
+        np.testing.assert_allclose(0.5 * xd @ M @ xd, ke_joint, rtol=1e-12)
 
 
-def test_generalised_forces_do_the_virtual_work_of_the_loads(skel):
-    rng = np.random.default_rng(5)
-    q, qd, qdd = _state(skel, rng)
-    loads = _loads(skel, rng)
+def test_generalised_forces_do_the_virtual_work_of_the_loads(skel, frames):
+    q, qd, _, loads, res = frames
     no_gravity = jaxbio.Skeleton(
         **{**{f: getattr(skel, f) for f in skel.__dataclass_fields__}, "gravity": jnp.zeros(3)}
     )
-    x = natural.coordinates(skel, q)
-    xd, _ = natural.solve_motion(skel, x, q, qd, qdd)
-    Q = natural.generalized_forces(no_gravity, x, loads)
-    power = jnp.sum(Q * xd)
+    one = _frame(loads, 0)
+    Q = jax.jit(lambda x, ld: natural.generalized_forces(no_gravity, x, ld))(res.x[0], one)
+    power = jnp.sum(Q * res.xd[0])
     # the same power from the body velocities: f . v(point) + n . omega
-    kin = jaxbio.forward_kinematics(skel, q, qd)
+    kin = jax.jit(lambda a, b: jaxbio.forward_kinematics(skel, a, b))(q[0], qd[0])
     expected = 0.0
-    for k, b in enumerate(loads.body):
+    for k, b in enumerate(one.body):
         v_point = kin.linear_velocity[b] + jnp.cross(
-            kin.angular_velocity[b], loads.point[k] - kin.position[b]
+            kin.angular_velocity[b], one.point[k] - kin.position[b]
         )
-        expected += loads.force[k] @ v_point + loads.moment[k] @ kin.angular_velocity[b]
+        expected += one.force[k] @ v_point + one.moment[k] @ kin.angular_velocity[b]
     np.testing.assert_allclose(power, expected, rtol=1e-12)
 
 
