@@ -63,6 +63,19 @@ def _jit(fn):
     return filter_jit_with_options(fn, options=classic_emitter_options)
 
 
+def _check_x(skel: Skeleton, x, name: str):
+    if jnp.shape(x) != (skel.nbody, 4, 3):
+        raise ValueError(
+            f"`{name}` must be natural coordinates of shape (nbody, 4, 3) = "
+            f"({skel.nbody}, 4, 3), got {jnp.shape(x)}"
+        )
+
+
+def _check_iterations(iterations):
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"`iterations` must be a non-negative integer, got {iterations!r}")
+
+
 class NaturalResult(eqx.Module):
     """Inverse dynamics in natural coordinates, for one frame.
 
@@ -288,10 +301,7 @@ def constraints(
         (nbody, 12), zero for a consistent pair (x, q).
     """
     check_q(skel, q)
-    if jnp.shape(x) != (skel.nbody, 4, 3):
-        raise ValueError(
-            f"`x` must have shape (nbody, 4, 3) = ({skel.nbody}, 4, 3), got {jnp.shape(x)}"
-        )
+    _check_x(skel, x, "x")
     return _constraints(skel, x, q)
 
 
@@ -309,6 +319,7 @@ def constraint_jacobian(
     Dense, by autodiff (for inspection and tests); the solvers use its tree-ordered blocks.
     """
     check_q(skel, q)
+    _check_x(skel, x, "x")
     return _constraint_jacobian(skel, jnp.asarray(x), q)
 
 
@@ -346,10 +357,9 @@ def solve_positions(
         (nbody, 4, 3) natural coordinates; check with :func:`constraints`.
     """
     check_q(skel, q)
-    if guess is not None and jnp.shape(guess) != (skel.nbody, 4, 3):
-        raise ValueError(
-            f"`guess` must have shape (nbody, 4, 3) = ({skel.nbody}, 4, 3), got {jnp.shape(guess)}"
-        )
+    if guess is not None:
+        _check_x(skel, guess, "guess")
+    _check_iterations(iterations)
     return _solve_positions(skel, q, guess, iterations)
 
 
@@ -393,10 +403,7 @@ def solve_motion(
     check_q(skel, q)
     check_q(skel, qd, "qd", skel.nv)
     check_q(skel, qdd, "qdd", skel.nv)
-    if jnp.shape(x) != (skel.nbody, 4, 3):
-        raise ValueError(
-            f"`x` must have shape (nbody, 4, 3) = ({skel.nbody}, 4, 3), got {jnp.shape(x)}"
-        )
+    _check_x(skel, x, "x")
     xd, xdd, _, _ = _motion(skel, x, q, qd, qdd)
     return xd, xdd
 
@@ -465,6 +472,7 @@ def generalized_forces(
     Returns:
         (nbody, 4, 3) generalised forces.
     """
+    _check_x(skel, x, "x")
     _check_loads(skel, loads)
     dtype = x.dtype
     g = skel.gravity.astype(dtype)
@@ -532,10 +540,9 @@ def inverse_dynamics(
     check_q(skel, qd, "qd", skel.nv)
     check_q(skel, qdd, "qdd", skel.nv)
     _check_loads(skel, loads)
-    if guess is not None and jnp.shape(guess) != (skel.nbody, 4, 3):
-        raise ValueError(
-            f"`guess` must have shape (nbody, 4, 3) = ({skel.nbody}, 4, 3), got {jnp.shape(guess)}"
-        )
+    if guess is not None:
+        _check_x(skel, guess, "guess")
+    _check_iterations(iterations)
     return _inverse_dynamics(skel, q, qd, qdd, loads, guess, iterations)
 
 

@@ -197,8 +197,12 @@ def test_float32_stays_close_to_float64(skel):
 def test_bad_inputs_name_the_argument(skel):
     q = skel.neutral_q(jnp.float64)
     v = jnp.zeros(skel.nv)
-    with pytest.raises(ValueError, match=r"`guess` must have shape \(nbody, 4, 3\)"):
+    with pytest.raises(ValueError, match=r"`guess` must be natural coordinates of shape"):
         natural.solve_positions(skel, q, jnp.zeros((2, 4, 3)))
+    with pytest.raises(ValueError, match="`iterations` must be a non-negative integer"):
+        natural.solve_positions(skel, q, iterations=-1)
+    with pytest.raises(ValueError, match=r"`x` must be natural coordinates of shape"):
+        natural.solve_motion(skel, jnp.zeros((5, 3)), q, v, v)
     with pytest.raises(ValueError, match="`qd` must have shape"):
         natural.inverse_dynamics(skel, q, jnp.zeros(3), v)
     with pytest.raises(ValueError, match="`q` must have shape"):
