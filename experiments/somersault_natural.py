@@ -17,9 +17,13 @@ right ankle, knee, hip, the neck and the right shoulder, world components: x ant
 y medial-lateral, z vertical), ``summary.json`` (peaks, engine agreement, timings) and
 ``somersault_natural.png`` (the paper's Figs. 5, 6 and 8 for this motion).
 
-This is not the paper's handspring vault (no springboard, no table, no recorded data), so its
-peak values are not the paper's; the medial-lateral ground reaction by CoM-trajectory
-optimisation is the ``jaxbio identify`` pipeline (README, identification).
+The paper's other step follows: the medial-lateral ground reaction is dropped from the
+"measured" force and found again by minimising the difference between the CoM of the
+segment kinematics and the CoM obtained by integrating the forces, in the frontal plane
+(:mod:`jaxbio.identification`, segment parameters fixed; noise-free data here, see
+``jaxbio identify`` and experiments/identify_synthetic.py for noisy data). This is not the
+paper's handspring vault (no springboard, no table, no recorded data), so its peak values are
+not the paper's.
 
     python experiments/somersault_natural.py [--out DIR] [--overwrite] [--seed N]
 """
@@ -90,6 +94,37 @@ def solve_natural(skel, q, qd, qdd, loads):
     return jax.block_until_ready(res)
 
 
+def estimate_ml(skel, trial, knot_spacing: float = 0.05, steps: int = 30):
+    """The paper's medial-lateral ground reaction: minimise the frontal-plane CoM error.
+
+    The measured force keeps its vertical and antero-posterior components; its
+    medial-lateral one is ignored and replaced by a spline (the ratio to the vertical force,
+    zero off contact) and found, with the initial CoM position and velocity, so that the CoM
+    obtained by integrating the forces follows the CoM of the segment kinematics along y.
+    Returns the estimated and the true (applied) ML force of both feet, (T,) each.
+    """
+    from jaxbio.identification import losses as L
+    from jaxbio.identification import params as PM
+    from jaxbio.identification.fit import fit
+
+    batch = L.make_batch(
+        [trial],
+        skel,
+        contact_bodies=("r_foot", "l_foot"),
+        knot_spacing=knot_spacing,
+        estimate_ml=True,
+    )
+    pm = PM.param_map(skel, masses=False, com=False, ntrial=1, ncontact=2, nbasis=batch.nbasis)
+    loss = L.Loss((L.CoMTrajectory(1.0, 1e-3, axes=(1,)), L.Smoothness(1.0)))
+    sol = fit(pm, loss, batch, skeleton=skel, max_steps=steps, progress=False, throw=False)
+    tp = jax.tree.map(lambda a: a[0], pm.trial_params(sol.theta))
+    bk = jax.tree.map(lambda a: a[0], batch)
+    force = np.asarray(L.total_forces(bk, tp))[: len(trial["time"])]
+    if not np.all(np.isfinite(force)):
+        raise FloatingPointError("the medial-lateral force estimate holds NaN or inf")
+    return force[:, :, 1].sum(1), np.asarray(trial["force"])[:, :, 1].sum(1), sol
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(ROOT / "outputs" / "somersault_natural"))
@@ -135,9 +170,25 @@ def main(argv=None) -> int:
         f"largest constraint residual {residual:.1e}"
     )
 
+    t1 = time.perf_counter()
+    ml_est, ml_true, ml_sol = estimate_ml(skel, trial)
+    ml_rms = float(np.sqrt(np.mean((ml_est - ml_true) ** 2)))
+    ml_peak = float(np.abs(ml_true).max())
+    print(
+        f"[{time.perf_counter() - t0:6.1f} s] ML ground reaction from the frontal-plane CoM "
+        f"trajectory ({ml_sol.status}, {ml_sol.steps} steps, {time.perf_counter() - t1:.1f} s): "
+        f"RMS error {ml_rms:.2f} N = {100 * ml_rms / max(ml_peak, 1e-9):.1f} % of the peak "
+        f"{ml_peak:.1f} N"
+    )
+
     time_s = np.asarray(trial["time"])
     contact = np.asarray(trial["contact"]).max(axis=1) > 0
-    rows = {"time_s": time_s, "contact": contact.astype(int)}
+    rows = {
+        "time_s": time_s,
+        "contact": contact.astype(int),
+        "ml_force_true_N": ml_true,
+        "ml_force_estimated_N": ml_est,
+    }
     summary_joints = {}
     for jn, (body, dof) in JOINTS.items():
         b = skel.body_index(body)
@@ -174,6 +225,15 @@ def main(argv=None) -> int:
         "ground_reaction_peak_body_weights": float(
             np.linalg.norm(grf, axis=1).max() / (float(skel.total_mass) * 9.81)
         ),
+        "ml_ground_reaction": {
+            "method": "frontal-plane CoM trajectory error minimised over a spline ML force "
+            "(ratio to the vertical force) and the initial CoM state; noise-free data",
+            "status": ml_sol.status,
+            "steps": int(ml_sol.steps),
+            "rms_error_N": ml_rms,
+            "peak_N": ml_peak,
+            "rms_error_pct_of_peak": 100 * ml_rms / max(ml_peak, 1e-9),
+        },
         "joints": summary_joints,
     }
     with atomic_output_dir(args.out, overwrite=args.overwrite) as tmp:
@@ -202,7 +262,7 @@ def _plot(path, t, contact, rows, grf):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    fig, axs = plt.subplots(3, 2, figsize=(11, 10), sharex=True)
 
     def shade(ax):
         if contact.any():
@@ -235,16 +295,31 @@ def _plot(path, t, contact, rows, grf):
         ax.plot(t, rows[f"neck_moment_{ax_name}_Nm"], label=f"neck moment {ax_name}")
     ax.plot(t, rows["r_shoulder_flex_torque_Nm"], "k--", label="r_shoulder_flex torque")
     ax.set_ylabel("[N m]")
-    ax.set_xlabel("time [s]")
     ax.set_title("neck and shoulder (paper Figs. 7, 8)")
     ax.legend(fontsize=8)
     ax = axs[1, 1]
     shade(ax)
-    for k, name in enumerate(("AP", "ML", "vertical")):
+    for k, name in ((0, "AP"), (2, "vertical")):
         ax.plot(t, grf[:, k], label=name)
     ax.set_ylabel("ground reaction [N]")
+    ax.set_title("ground reaction, both feet (as measured)")
+    ax.legend(fontsize=8)
+    ax = axs[2, 1]
+    shade(ax)
+    ax.plot(t, rows["ml_force_true_N"], label="applied")
+    ax.plot(t, rows["ml_force_estimated_N"], "k--", label="from the frontal-plane CoM trajectory")
+    ax.set_ylabel("ML ground reaction [N]")
     ax.set_xlabel("time [s]")
-    ax.set_title("ground reaction (both feet)")
+    ax.set_title("medial-lateral ground reaction (not measured)")
+    ax.legend(fontsize=8)
+    ax = axs[2, 0]
+    shade(ax)
+    for jn, ls in (("r_hip", "-"), ("r_knee", "--")):
+        for ax_name, col in (("x", "C3"), ("z", "C4")):
+            ax.plot(t, rows[f"{jn}_moment_{ax_name}_Nm"], ls, color=col, label=f"{jn} {ax_name}")
+    ax.set_ylabel("joint moment [N m]")
+    ax.set_xlabel("time [s]")
+    ax.set_title("leg moments about the AP (x) and vertical (z) axes")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -225,4 +225,6 @@ def test_somersault_experiment_engines_agree(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert max(summary["agreement_with_rnea_relative"].values()) < 1e-9
     assert summary["max_constraint_residual"] < 1e-12
+    ml = summary["ml_ground_reaction"]
+    assert ml["status"] != "diverged" and ml["rms_error_N"] < 0.5 * ml["peak_N"]
     assert (out / "timeseries.csv").stat().st_size > 0
