@@ -7,6 +7,8 @@ from .dynamics import (
     bias_forces,
     forward_dynamics,
     inverse_dynamics,
+    joint_centres,
+    joint_reactions,
     mass_matrix,
     quasi_static,
 )
@@ -41,6 +43,8 @@ __all__ = [
     "forward_dynamics",
     "forward_kinematics",
     "inverse_dynamics",
+    "joint_centres",
+    "joint_reactions",
     "load_mjcf",
     "load_osim",
     "read_c3d",

@@ -20,6 +20,7 @@ from jaxtyping import Array, Float
 
 from . import _tree, _unrolled
 from ._xla import classic_emitter_options, filter_jit_with_options
+from .kinematics import forward_kinematics
 from .loads import ExternalLoads
 from .skeleton import Skeleton, check_q
 
@@ -149,6 +150,82 @@ def quasi_static(
     check_q(skel, q)
     z = jnp.zeros(skel.nv, jnp.result_type(q, skel.mass))
     return inverse_dynamics(skel, q, z, z, loads)
+
+
+def joint_centres(skel: Skeleton, q: Float[Array, " nq"]) -> Float[Array, "nbody 3"]:
+    """World position of each body's joint centre: its first joint's anchor.
+
+    A body without joints, or with a free or custom first joint, uses its frame origin.
+    """
+    check_q(skel, q)
+    kin = forward_kinematics(skel, q)
+    anchors = []
+    for i in range(skel.nbody):
+        js = skel.body_joints[i]
+        jt = skel.joints[js[0]] if js else None
+        a = getattr(jt, "anchor", None) if jt is not None and jt.kind != "custom" else None
+        anchors.append(np.zeros(3) if a is None else a)
+    local = jnp.stack([jnp.asarray(a, kin.position.dtype) for a in anchors])
+    return kin.position + jnp.einsum("bij,bj->bi", kin.rotation, local)
+
+
+_FRAMES = ("world", "child", "parent")
+
+
+def joint_reactions(
+    skel: Skeleton,
+    q: Float[Array, " nq"],
+    result,
+    frame: str = "child",
+    about: str = "joint",
+) -> tuple[Float[Array, "nbody 3"], Float[Array, "nbody 3"]]:
+    """Joint reactions expressed in a body frame and taken about the joint centre.
+
+    :func:`inverse_dynamics` (and :func:`jaxbio.natural.inverse_dynamics`) report the force
+    and moment that the parent exerts on each body in world components, the moment about the
+    body origin. Anatomical readings (compression along the shank, a knee's
+    varus-valgus moment) want them in the segment's own axes, about the joint centre.
+
+    Args:
+        skel: the skeleton.
+        q: the configuration the result was computed at (nq,).
+        result: an inverse-dynamics result (fields ``joint_force``, ``joint_moment``,
+            ``body_position``).
+        frame: ``"child"`` (the body's own axes), ``"parent"`` (its parent's; the world's
+            for a root) or ``"world"``.
+        about: ``"joint"`` (:func:`joint_centres`) or ``"origin"`` (the body frame origin).
+
+    Returns:
+        (force, moment), each (nbody, 3), in ``frame`` components.
+    """
+    if frame not in _FRAMES:
+        raise ValueError(f"`frame` must be one of {_FRAMES}, got {frame!r}")
+    if about not in ("joint", "origin"):
+        raise ValueError(f"`about` must be 'joint' or 'origin', got {about!r}")
+    for name in ("joint_force", "joint_moment", "body_position"):
+        if not hasattr(result, name):
+            raise TypeError(
+                f"`result` must be an inverse-dynamics result with `{name}`, "
+                f"got {type(result).__name__}"
+            )
+    if jnp.shape(result.joint_force) != (skel.nbody, 3):
+        raise ValueError(
+            f"`result` must hold one frame: joint_force of shape ({skel.nbody}, 3), got "
+            f"{jnp.shape(result.joint_force)}; use jax.vmap over frames"
+        )
+    check_q(skel, q)
+    force = result.joint_force
+    moment = result.joint_moment
+    if about == "joint":
+        moment = moment + jnp.cross(result.body_position - joint_centres(skel, q), force)
+    if frame == "world":
+        return force, moment
+    R = forward_kinematics(skel, q).rotation
+    if frame == "parent":
+        eye = jnp.eye(3, dtype=R.dtype)[None]
+        R = jnp.concatenate([eye, R])[np.asarray(skel.parent) + 1]
+    to_local = jnp.swapaxes(R, -1, -2)
+    return jnp.einsum("bij,bj->bi", to_local, force), jnp.einsum("bij,bj->bi", to_local, moment)
 
 
 def bias_forces(
