@@ -88,6 +88,8 @@ def solve_natural(skel, q, qd, qdd, loads):
         return x, x
 
     _, xs = jax.lax.scan(step, x0, q)
+    # two more Newton steps from the warm-started positions: at low frame rates the four steps
+    # of the scan leave residuals of ~1e-11
     res = jax.vmap(lambda a, b, c, ld, g: natural.inverse_dynamics(skel, a, b, c, ld, g, 2))(
         q, qd, qdd, loads, xs
     )

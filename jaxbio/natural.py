@@ -366,7 +366,11 @@ def solve_positions(
 @_jit
 def _solve_positions(skel, q, guess, iterations):
     x0 = _coordinates(skel, q) if guess is None else jnp.asarray(guess)
-    A, b = relative_poses(skel, q)
+    return _newton(skel, x0, *relative_poses(skel, q), iterations)
+
+
+def _newton(skel, x0, A, b, iterations):
+    """``iterations`` Newton steps on the constraints for the relative poses (A, b)."""
     shape = (skel.nbody, 4, 3)
 
     def step(_, x):
@@ -410,9 +414,13 @@ def solve_motion(
 
 @_jit
 def _motion(skel, x, q, qd, qdd):
+    return _motion_at(skel, x, q, qd, qdd, *relative_poses(skel, q))
+
+
+def _motion_at(skel, x, q, qd, qdd, A, b):
+    """:func:`solve_motion` given the relative poses (A, b) of ``q``; also the blocks, Phi_q."""
     dtype = x.dtype
     shape = (skel.nbody, 4, 3)
-    A, b = relative_poses(skel, q)
     B = _blocks(skel, x, A, b)
     zero_v = jnp.zeros(skel.nv, dtype)
 
@@ -548,9 +556,11 @@ def inverse_dynamics(
 
 @_jit
 def _inverse_dynamics(skel, q, qd, qdd, loads, guess, iterations):
-    x = _solve_positions(skel, q, guess, iterations)
-    residual = jnp.max(jnp.abs(_constraints(skel, x, q)))
-    xd, xdd, B, Jq = _motion(skel, x, q, qd, qdd)
+    A, b = relative_poses(skel, q)  # the joint coordinates enter only here
+    x0 = _coordinates(skel, q) if guess is None else jnp.asarray(guess)
+    x = _newton(skel, x0, A, b, iterations)
+    residual = jnp.max(jnp.abs(_phi(skel, x, A, b)))
+    xd, xdd, B, Jq = _motion_at(skel, x, q, qd, qdd, A, b)
     Mbar = _mass_blocks(skel, x.dtype)
     inertial = jnp.einsum("bij,bjc->bic", Mbar, xdd)  # M xdd, block-diagonal
     Q = generalized_forces(skel, x, loads)
