@@ -55,6 +55,7 @@ __all__ = [
     "seated_posture",
     "seated_sagittal_model",
     "whole_body_model",
+    "foot_contact_spheres",
 ]
 
 SEATED_SEGMENTS = (
@@ -924,3 +925,62 @@ def whole_body_model(
         gravity=np.array([0.0, 0.0, -float(gravity)]),
     )
     return skel.validate()
+
+
+def foot_contact_spheres(
+    skel: Skeleton, *, radius: float = 0.02, forefoot_width: float = 0.08
+) -> dict[str, np.ndarray]:
+    """Contact sphere centres for the feet of :func:`whole_body_model`, for ``to_mjcf``.
+
+    Three spheres per foot, touching the sole's plane at the neutral standing pose: one under
+    the heel (the ``HEEL`` marker) and two under the forefoot, ``forefoot_width`` apart
+    across the foot, 3 cm behind the toe tip (``TTIP``), about where the first and fifth
+    metatarsal heads bear weight.
+
+    Args:
+        skel: a skeleton with ``r_foot``/``l_foot`` bodies and their ``*_HEEL``/``*_TTIP``
+            markers (the whole-body template).
+        radius: sphere radius [m]; the centres sit ``radius`` above the sole.
+        forefoot_width: distance between the two forefoot spheres [m].
+
+    Returns:
+        ``{"r_foot": (3, 3), "l_foot": (3, 3)}`` centres in the foot frames [m].
+    """
+    from .kinematics import forward_kinematics
+
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"`radius` must be a positive length [m], got {radius}")
+    if not (np.isfinite(forefoot_width) and forefoot_width >= 0):
+        raise ValueError(
+            f"`forefoot_width` must be a non-negative length [m], got {forefoot_width}"
+        )
+    g = np.asarray(skel.gravity, dtype=np.float64)
+    if not np.linalg.norm(g) > 0:
+        raise ValueError(f"the skeleton's gravity {g} does not define 'up' for the soles")
+    up = -g / np.linalg.norm(g)
+    kin = forward_kinematics(skel, skel.neutral_q())
+    out = {}
+    for side in ("r", "l"):
+        body = f"{side}_foot"
+        need = [body, f"{side}_HEEL", f"{side}_TTIP"]
+        missing = [n for n in need if n not in skel.body_names + tuple(skel.marker_names)]
+        if missing:
+            raise ValueError(
+                f"`skel` lacks {', '.join(missing)}: foot_contact_spheres needs the feet and "
+                "heel/toe markers of whole_body_model"
+            )
+        i = skel.body_names.index(body)
+        R = np.asarray(kin.rotation[i], dtype=np.float64)
+        mk = {n: np.asarray(skel.marker_pos[skel.marker_names.index(n)]) for n in need[1:]}
+        heel, toe = mk[f"{side}_HEEL"], mk[f"{side}_TTIP"]
+        up_b = R.T @ up
+        fwd = toe - heel
+        fwd = fwd - (fwd @ up_b) * up_b
+        fwd = fwd / np.linalg.norm(fwd)
+        across = np.cross(up_b, fwd)
+        ball = toe - 0.03 * fwd
+        pts = np.stack(
+            [heel, ball + 0.5 * forefoot_width * across, ball - 0.5 * forefoot_width * across]
+        )
+        out[body] = pts + radius * up_b
+    return out

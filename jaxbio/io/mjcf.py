@@ -12,9 +12,11 @@ the rigid-body dynamics but cannot be represented raise ``NotImplementedError``.
 
 import os
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..joints import Ball, Free, Hinge, Slide
 from ..skeleton import Skeleton
@@ -249,7 +251,17 @@ def load_mjcf(path_or_xml, *, warn: bool = True) -> Skeleton:
     return skel
 
 
-def to_mjcf(skel: Skeleton, *, model_name: str = "jaxbio", geoms: bool = True) -> str:
+def to_mjcf(
+    skel: Skeleton,
+    *,
+    model_name: str = "jaxbio",
+    geoms: bool = True,
+    contacts: Mapping[str, ArrayLike] | None = None,
+    contact_radius: float = 0.02,
+    floor: float | None = None,
+    friction: float = 0.8,
+    options: Mapping[str, str] | None = None,
+) -> str:
     """An MJCF document of ``skel``, for MuJoCo / MJX simulation of the same rigid bodies.
 
     The inverse of :func:`load_mjcf` for skeletons of Hinge, Slide, Ball and Free joints:
@@ -257,14 +269,28 @@ def to_mjcf(skel: Skeleton, *, model_name: str = "jaxbio", geoms: bool = True) -
     frames, markers (as sites) and gravity, and MuJoCo's rigid-body dynamics of the written
     model equal jaxbio's (MuJoCo lists sites body by body, so markers come back in that
     order). Inertias are written in the body frame (``fullinertia``), so MuJoCo
-    re-diagonalises them. Contacts, actuators and muscles are not part of a Skeleton and are
-    not written.
+    re-diagonalises them. Actuators and muscles are not part of a Skeleton and are not
+    written; drive the model through ``qfrc_applied`` (generalised forces in jaxbio's and
+    MuJoCo's common qvel layout).
+
+    For forward simulation with ground contact, ``contacts`` puts massless collision spheres
+    on bodies and ``floor`` a plane normal to gravity; only sphere-floor pairs collide
+    (``contype``/``conaffinity`` bits), so segments never collide with each other. Read
+    the contact forces of a simulated instant back as jaxbio loads with
+    :func:`mujoco_external_loads` (MuJoCo C) or :func:`mjx_external_loads` (MJX).
 
     Args:
         skel: the skeleton (concrete arrays; any float dtype).
         model_name: the ``<mujoco model=...>`` name.
         geoms: add a non-colliding capsule from each body's origin to each child's, and a
             sphere at its CoM, for viewing only (``contype = conaffinity = 0``, no mass).
+        contacts: body name -> sphere centres in that body's frame [m], shape (k, 3) or (3,).
+        contact_radius: radius of the contact spheres [m].
+        floor: height of the floor plane along minus gravity [m] (``None``: no floor).
+        friction: sliding friction coefficient of the contacts (torsional 0.005, rolling
+            1e-4, MuJoCo's defaults).
+        options: extra attributes of ``<option>`` (e.g. ``{"timestep": "0.001",
+            "tolerance": "1e-10"}``); ``gravity`` comes from the skeleton.
 
     Returns:
         The MJCF text.
@@ -272,6 +298,8 @@ def to_mjcf(skel: Skeleton, *, model_name: str = "jaxbio", geoms: bool = True) -
     Raises:
         NotImplementedError: a joint MuJoCo has no counterpart for (e.g. an OpenSim
             ``CustomJoint``), naming the joint.
+        ValueError: an unknown body in ``contacts``, centres of the wrong shape or not
+            finite, a non-positive radius or negative friction, a floor without gravity.
     """
     import xml.etree.ElementTree as ET
 
@@ -285,15 +313,44 @@ def to_mjcf(skel: Skeleton, *, model_name: str = "jaxbio", geoms: bool = True) -
     def fmt(a) -> str:
         return " ".join(f"{float(x):.17g}" for x in np.ravel(np.asarray(a, dtype=np.float64)))
 
+    spheres = _contact_spheres(skel, contacts, contact_radius, friction)
+    g = np.asarray(skel.gravity, dtype=np.float64)
+    if floor is not None:
+        if not np.isfinite(floor):
+            raise ValueError(f"`floor` must be a finite height [m], got {floor}")
+        if not np.linalg.norm(g) > 0:
+            raise ValueError(
+                f"`floor` needs gravity to define 'down', but the skeleton's gravity is {g}"
+            )
+    opts = {str(k): str(v) for k, v in (options or {}).items()}
+    if "gravity" in opts:
+        raise ValueError("`options` must not set 'gravity': it comes from the skeleton")
     root = ET.Element("mujoco", {"model": model_name})
     ET.SubElement(root, "compiler", {"angle": "radian", "inertiafromgeom": "false"})
-    ET.SubElement(root, "option", {"gravity": fmt(skel.gravity)})
+    ET.SubElement(root, "option", {"gravity": fmt(skel.gravity), **opts})
     if geoms:
         default = ET.SubElement(root, "default")
         ET.SubElement(
             default, "geom", {"contype": "0", "conaffinity": "0", "group": "1", "mass": "0"}
         )
     world = ET.SubElement(root, "worldbody")
+    if floor is not None:
+        up = -g / np.linalg.norm(g)
+        ET.SubElement(
+            world,
+            "geom",
+            {
+                "name": "floor",
+                "type": "plane",
+                "size": "0 0 1",
+                "pos": fmt(up * float(floor)),
+                "zaxis": fmt(up),
+                "contype": "1",
+                "conaffinity": "2",
+                "friction": fmt([friction, 0.005, 0.0001]),
+                "group": "0",
+            },
+        )
     elems = {}
     for i, name in enumerate(skel.body_names):
         parent = world if skel.parent[i] < 0 else elems[skel.parent[i]]
@@ -349,6 +406,23 @@ def to_mjcf(skel: Skeleton, *, model_name: str = "jaxbio", geoms: bool = True) -
                     "geom",
                     {"type": "capsule", "size": "0.015", "fromto": fmt(np.r_[np.zeros(3), d])},
                 )
+    for i, centres in spheres.items():
+        for k, c in enumerate(centres):
+            ET.SubElement(
+                elems[i],
+                "geom",
+                {
+                    "name": f"{skel.body_names[i]}_contact{k}",
+                    "type": "sphere",
+                    "size": fmt(contact_radius),
+                    "pos": fmt(c),
+                    "contype": "2",
+                    "conaffinity": "1",
+                    "mass": "0",
+                    "friction": fmt([friction, 0.005, 0.0001]),
+                    "group": "2",
+                },
+            )
     for k, name in enumerate(skel.marker_names):
         ET.SubElement(
             elems[skel.marker_body[k]],
@@ -357,3 +431,113 @@ def to_mjcf(skel: Skeleton, *, model_name: str = "jaxbio", geoms: bool = True) -
         )
     ET.indent(root)
     return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _contact_spheres(skel, contacts, radius, friction) -> dict[int, np.ndarray]:
+    """Validated ``to_mjcf`` contact spheres: body index -> (k, 3) centres."""
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"`contact_radius` must be a positive length [m], got {radius}")
+    if not (np.isfinite(friction) and friction >= 0):
+        raise ValueError(f"`friction` must be a non-negative coefficient, got {friction}")
+    out = {}
+    for name, centres in (contacts or {}).items():
+        if name not in skel.body_names:
+            raise ValueError(
+                f"`contacts`: no body named '{name}' in the skeleton (bodies: "
+                f"{', '.join(skel.body_names)})"
+            )
+        c = np.asarray(centres, dtype=np.float64)
+        if c.ndim == 1:
+            c = c[None]
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(
+                f"`contacts['{name}']` must be sphere centres of shape (k, 3) or (3,), got "
+                f"{np.shape(centres)}"
+            )
+        if not np.isfinite(c).all():
+            raise ValueError(f"`contacts['{name}']` holds non-finite centres: {c.tolist()}")
+        out[skel.body_names.index(name)] = c
+    return out
+
+
+def _mujoco_body_ids(names_to_id, skel) -> np.ndarray:
+    ids = []
+    for name in skel.body_names:
+        i = names_to_id(name)
+        if i < 0:
+            raise ValueError(
+                f"`model` has no body named '{name}' (a body of `skel`): the MuJoCo model "
+                "must come from this skeleton (e.g. `to_mjcf(skel)`)"
+            )
+        ids.append(i)
+    return np.asarray(ids)
+
+
+def mujoco_external_loads(model, data, skel: Skeleton):
+    """The external wrenches MuJoCo applies to each body at one instant, as jaxbio loads.
+
+    Contact forces, ``xfrc_applied`` and equality-constraint forces on every body of
+    ``skel`` (MuJoCo's ``cfrc_ext``, from ``mj_rnePostConstraint``), one load per body, the
+    force acting at the body's subtree centre of mass with its moment about that point as
+    the free moment. With them, ``jaxbio.inverse_dynamics(skel, data.qpos, data.qvel,
+    data.qacc, loads).tau`` equals what MuJoCo's equations of motion balance:
+    ``M qacc + c - J^T f_contact``, i.e. ``qfrc_applied + qfrc_actuator + qfrc_passive``
+    up to the constraint solver's tolerance.
+
+    Args:
+        model: a ``mujoco.MjModel`` whose bodies carry the names of ``skel``'s.
+        data: its ``mujoco.MjData`` after ``mj_forward`` (the contacts and constraint forces
+            of the current state; after ``mj_step`` they belong to the previous state).
+            Only ``cacc``, ``cfrc_int`` and ``cfrc_ext`` are written.
+        skel: the skeleton the model was made from.
+
+    Returns:
+        :class:`jaxbio.ExternalLoads` with one load per body of ``skel``, float64.
+    """
+    import mujoco
+
+    from ..loads import ExternalLoads
+
+    if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
+        raise TypeError(
+            f"`model`, `data` must be a mujoco.MjModel and its mujoco.MjData, got "
+            f"{type(model).__name__}, {type(data).__name__} (for MJX use mjx_external_loads)"
+        )
+    ids = _mujoco_body_ids(lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n), skel)
+    mujoco.mj_rnePostConstraint(model, data)
+    cf = np.array(data.cfrc_ext[ids])
+    point = np.array(data.subtree_com[model.body_rootid[ids]])
+    return ExternalLoads(tuple(range(len(ids))), cf[:, 3:], point, cf[:, :3])
+
+
+def mjx_external_loads(model, data, skel: Skeleton):
+    """:func:`mujoco_external_loads` for MJX: jit- and vmap-able over ``data``.
+
+    Args:
+        model: the ``mjx.Model`` (``mjx.put_model`` of a model made from ``skel``).
+        data: an ``mjx.Data`` after ``mjx.forward`` (batched or not: use under ``jax.vmap``
+            for a batch).
+        skel: the skeleton the model was made from.
+
+    Returns:
+        :class:`jaxbio.ExternalLoads` with one load per body of ``skel``, in ``data``'s
+        dtype.
+    """
+    import mujoco
+    from mujoco import mjx
+
+    from ..loads import ExternalLoads
+
+    if not isinstance(model, mjx.Model):
+        raise TypeError(
+            f"`model` must be an mjx.Model, got {type(model).__name__} (for MuJoCo C use "
+            "mujoco_external_loads)"
+        )
+    ids = _mujoco_body_ids(lambda n: mjx.name2id(model, mujoco.mjtObj.mjOBJ_BODY, n), skel)
+    d = mjx.rne_postconstraint(model, data)
+    # MJX 3.3+ keeps cfrc_ext with its JAX implementation's fields (the public attribute
+    # is deprecated there).
+    impl = getattr(d, "_impl", None)
+    cf = (impl.cfrc_ext if hasattr(impl, "cfrc_ext") else d.cfrc_ext)[ids]
+    point = d.subtree_com[np.asarray(model.body_rootid)[ids]]
+    return ExternalLoads(tuple(range(len(ids))), cf[:, 3:], point, cf[:, :3])
