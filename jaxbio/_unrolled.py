@@ -20,6 +20,7 @@ Only :class:`~jaxbio.joints.Hinge`, :class:`~jaxbio.joints.Slide`,
 ``NotImplementedError`` otherwise (callers fall back to the level-vectorised recursions).
 """
 
+import os
 from functools import reduce
 
 import jax
@@ -243,6 +244,8 @@ def _stage(*groups):
     exact and is not routed to the library kernels that a sum reduction goes to. The bodies'
     states and wrenches are staged, so each fusion computes one body's step.
     """
+    if os.environ.get("JAXBIO_UNROLLED_STAGE", "all") == "none":
+        return list(groups)  # benchmarking knob: leave the fusion decisions to XLA
     flat = [x for g in groups for x in g]
     for i, x in enumerate(flat):
         if not _const(x):
@@ -383,7 +386,7 @@ def rnea(skel, q, qd, qdd, loads: ExternalLoads | None = None, gravity: bool = T
                 acc_lin = _vadd(acc_lin, bias_lin)
             node.w, node.v = _vadd(w_b, vj_ang), _vadd(v_b, vj_lin)
             node.al, node.a = _vadd(al_b, acc_ang), _vadd(a_b, acc_lin)
-            if node.last:
+            if node.last and os.environ.get("JAXBIO_UNROLLED_STAGE", "all") != "wrench":
                 node.R, node.p, node.w, node.v, node.al, node.a = _stage(
                     node.R, node.p, node.w, node.v, node.al, node.a
                 )
