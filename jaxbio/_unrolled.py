@@ -234,6 +234,22 @@ def _vec(xs, k: int = 0) -> Vec:
     return (xs[k], xs[k + 1], xs[k + 2])
 
 
+def _stage_mode() -> str:
+    """Which materialisation points the unrolled program gets.
+
+    ``all`` (states and wrenches; XLA CPU), ``wrench`` (the inward pass only) or ``none``
+    (every fusion left to XLA; the GPU default: there XLA does not duplicate the cones, and
+    fewer kernels are faster: 1.06e8 against 8.0e7 frames/s staged, human44 float32 at 1e6
+    frames on an H200, BENCHMARKS.md). ``JAXBIO_UNROLLED_STAGE`` overrides the default.
+    """
+    mode = os.environ.get("JAXBIO_UNROLLED_STAGE")
+    if mode is None:
+        return "none" if jax.default_backend() in ("gpu", "cuda", "rocm") else "all"
+    if mode not in ("all", "wrench", "none"):
+        raise ValueError(f"JAXBIO_UNROLLED_STAGE must be 'all', 'wrench' or 'none', got {mode!r}")
+    return mode
+
+
 def _stage(*groups):
     """Materialise the traced scalars of ``groups`` (tuples of scalars); returns the groups.
 
@@ -244,7 +260,7 @@ def _stage(*groups):
     exact and is not routed to the library kernels that a sum reduction goes to. The bodies'
     states and wrenches are staged, so each fusion computes one body's step.
     """
-    if os.environ.get("JAXBIO_UNROLLED_STAGE", "all") == "none":
+    if _stage_mode() == "none":
         return list(groups)  # benchmarking knob: leave the fusion decisions to XLA
     flat = [x for g in groups for x in g]
     for i, x in enumerate(flat):
@@ -386,7 +402,7 @@ def rnea(skel, q, qd, qdd, loads: ExternalLoads | None = None, gravity: bool = T
                 acc_lin = _vadd(acc_lin, bias_lin)
             node.w, node.v = _vadd(w_b, vj_ang), _vadd(v_b, vj_lin)
             node.al, node.a = _vadd(al_b, acc_ang), _vadd(a_b, acc_lin)
-            if node.last and os.environ.get("JAXBIO_UNROLLED_STAGE", "all") != "wrench":
+            if node.last and _stage_mode() == "all":
                 node.R, node.p, node.w, node.v, node.al, node.a = _stage(
                     node.R, node.p, node.w, node.v, node.al, node.a
                 )
