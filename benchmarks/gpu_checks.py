@@ -117,7 +117,7 @@ def throughput(args):
     call = timeit(lambda: jax.block_until_ready(f(q, qd, qdd)), args.repeats)
     row = {
         "engine": args.engine,
-        "stage": os.environ.get("JAXBIO_UNROLLED_STAGE", "all"),
+        "stage": "-" if args.engine == "mjx" else os.environ.get("JAXBIO_UNROLLED_STAGE", "all"),
         "batch": args.batch,
         "compile_s": comp,
         "call_ms": call * 1e3,
