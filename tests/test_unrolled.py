@@ -227,3 +227,39 @@ def test_method_is_checked_and_auto_picks_the_engine(monkeypatch):
     jax.eval_shape(jax.vmap(auto, (None, 0)), skel, qs)
     jax.eval_shape(jax.vmap(lambda q: auto(skel, q)), qs[:2])
     assert len(calls) == 1  # differentiated, one frame, traced skeleton, small batch: levels
+
+
+@pytest.mark.parametrize("mode", ["none", "wrench"])
+def test_staging_modes_give_the_same_numbers(monkeypatch, mode):
+    """The materialisation points (GPU default: none) change the program, not the result."""
+    m = _model(
+        "<mujoco><worldbody><body><freejoint/><geom size='0.1' mass='3'/>"
+        "<body pos='0 0.1 -0.4'><joint type='ball'/><geom size='0.05' mass='1'/>"
+        "<body pos='0.3 0 0'><joint axis='0 1 0'/><geom size='0.04' mass='0.5'/>"
+        "</body></body></body></worldbody></mujoco>"
+    )
+    skel = jaxbio.load_mjcf(m, warn=False)
+    q, qd, qdd = (jnp.asarray(a) for a in random_states(m, 8, np.random.default_rng(3)))
+
+    def run():
+        # a fresh function each time, so that the program is traced under the current mode
+        f = jax.jit(
+            jax.vmap(lambda a, b, c: _unrolled.inverse_dynamics(skel, a, b, c).tau),
+            compiler_options=FAST_COMPILE,
+        )
+        n_eqns = len(
+            jax.make_jaxpr(jax.vmap(lambda a, b, c: _unrolled.inverse_dynamics(skel, a, b, c).tau))(
+                q, qd, qdd
+            ).eqns
+        )
+        return np.asarray(f(q, qd, qdd)), n_eqns
+
+    monkeypatch.setenv("JAXBIO_UNROLLED_STAGE", "all")
+    staged, n_staged = run()
+    monkeypatch.setenv("JAXBIO_UNROLLED_STAGE", mode)
+    other, n_other = run()
+    assert n_other < n_staged  # fewer materialisation points were traced
+    np.testing.assert_allclose(other, staged, rtol=1e-12, atol=1e-12 * np.abs(staged).max())
+    monkeypatch.setenv("JAXBIO_UNROLLED_STAGE", "some")
+    with pytest.raises(ValueError, match="JAXBIO_UNROLLED_STAGE.*'some'"):
+        run()
