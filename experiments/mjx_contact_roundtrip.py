@@ -10,8 +10,10 @@ reference motion plus a feed-forward from jaxbio's own inverse dynamics of that 
 
 From what MJX recorded at each instant (``qpos``, ``qvel``, ``qacc`` and the contact wrenches
 on the feet, ``jaxbio.io.mjx_external_loads``), jaxbio's inverse dynamics must give back:
-- the torques MJX applied at every joint and zero at the floating base (the equations of
-  motion are the same; what is left is the constraint solver's tolerance);
+- MuJoCo's own balance ``M qacc + c - J^T f`` at every instant (to round-off: the equations
+  of motion are the same);
+- hence the torques MJX applied at every joint and zero at the floating base, up to the
+  residual of MuJoCo's constraint solver (reported);
 - Newton's second law for the whole body: the floor force equals ``m (a_CoM - g)``, with the
   CoM acceleration from jaxbio's kinematics;
 - the CoM trajectory of the identification losses: the CoM integrated from the floor force
@@ -48,6 +50,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--stature", type=float, default=1.75)
     ap.add_argument("--sex", default="male", choices=("male", "female"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--solver-iterations", type=int, default=50, help="MuJoCo constraint-solver iterations"
+    )
     ap.add_argument("--overwrite", action="store_true")
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args(argv)
@@ -80,7 +85,7 @@ def main(argv=None) -> dict:
         options={
             "timestep": repr(args.dt),
             "tolerance": "1e-10",
-            "iterations": "50",
+            "iterations": str(args.solver_iterations),
             "ls_iterations": "20",
         },
     )
@@ -198,6 +203,9 @@ def main(argv=None) -> dict:
                 loads.force,
                 loads.point,
                 loads.moment,
+                # MuJoCo's own M qacc + c - J^T f: what the inverse dynamics must give back
+                # whatever the constraint solver's residual
+                mjx.mul_m(mx, d, d.qacc) + d.qfrc_bias - d.qfrc_constraint,
             )
             d = mjx.euler(mx, d)
             return d, rec
@@ -219,7 +227,7 @@ def main(argv=None) -> dict:
         f"({k * nstep / t_run:,.0f} steps/s)",
     )
     rec, q_ref = rec
-    t, q, qd, qdd, applied, f_ext, p_ext, m_ext = (np.asarray(a) for a in rec)
+    t, q, qd, qdd, applied, f_ext, p_ext, m_ext, balance = (np.asarray(a) for a in rec)
     track = np.degrees(np.abs(q[..., 7:] - np.asarray(q_ref)).max(axis=(1, 2)))
     if not np.isfinite(q).all():
         raise RuntimeError("the simulation diverged (NaN state); try a smaller --dt")
@@ -237,14 +245,21 @@ def main(argv=None) -> dict:
 
         return jax.vmap(jax.vmap(one))(q, qd, qdd, f, p, mo)
 
-    tau, tau_free, com, com_v, com_a = (
-        np.asarray(a) for a in inverse(q, qd, qdd, f_ext, p_ext, m_ext)
-    )
-    _log(t0, "jaxbio inverse dynamics of every instant done")
+    args_id = tuple(jnp.asarray(a) for a in (q, qd, qdd, f_ext, p_ext, m_ext))
+    jax.block_until_ready(inverse(*args_id))
+    tc = time.time()
+    out_id = jax.block_until_ready(inverse(*args_id))
+    t_id = time.time() - tc
+    tau, tau_free, com, com_v, com_a = (np.asarray(a) for a in out_id)
+    _log(t0, f"jaxbio inverse dynamics of all {k * nstep:,} instants: {t_id:.2f} s compiled")
 
     # 1. Actuation recovered.
     joint_err = np.abs(tau[..., 6:] - applied[..., 6:]).max(axis=(1, 2))
     joint_peak = np.abs(applied[..., 6:]).max(axis=(1, 2))
+    # ... against MuJoCo's equations of motion themselves (independent of the solver), and
+    # the constraint solver's residual, which the comparison with the applied torques carries
+    eom_err = np.abs(tau - balance).max(axis=(1, 2)) / np.abs(balance).max(axis=(1, 2))
+    solver = np.abs(balance - applied).max(axis=(1, 2))
     root_force_err = np.abs(tau[..., :3]).max(axis=(1, 2))
     root_moment_err = np.abs(tau[..., 3:6]).max(axis=(1, 2))
     # Without the loads the floating base carries the floor's wrench instead.
@@ -272,10 +287,13 @@ def main(argv=None) -> dict:
         "dt_s": args.dt,
         "mjx_seconds_first_call": t_first,
         "mjx_seconds_compiled": t_run,
+        "inverse_dynamics_seconds": t_id,
         "all_standing": bool(stand.all()),
         "tracking_error_max_deg": float(track.max()),
         "fraction_of_instants_without_floor_contact": float(airborne.max()),
         "com_height_min_m": float(com[..., 2].min()),
+        "equations_of_motion_error_relative": float(eom_err.max()),
+        "constraint_solver_residual_max": float(solver.max()),
         "joint_torque_error_max_Nm": float(joint_err.max()),
         "joint_torque_error_relative": float((joint_err / joint_peak).max()),
         "root_force_residual_max_N": float(root_force_err.max()),

@@ -208,6 +208,7 @@ def test_mjx_roundtrip_experiment(tmp_path):
     spec.loader.exec_module(mod)
     out = mod.main(["--out", str(tmp_path), "--variants", "2", "--duration", "0.3", "--no-plot"])
     assert out["all_standing"] and out["tracking_error_max_deg"] < 5.0
+    assert out["equations_of_motion_error_relative"] < 1e-12
     assert out["joint_torque_error_relative"] < 1e-10
     assert out["root_force_residual_max_N"] < 1e-8
     assert out["root_moment_residual_max_Nm"] < 1e-8
