@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One GPU session for the three GPU benchmarks, each under its own time limit, every table
+# One GPU session for the GPU benchmarks, each under its own time limit, every table
 # written to $OUT (or ./gpu_out) as it is measured so that a run cut short keeps what it had.
 #   BENCH=path/to/bench_xmls HAMNER=path/to/opensim_hamner2010_running bash benchmarks/gpu_suite.sh
-# Limits per part (seconds): T_IDENT, T_ID, T_IK; sizes: IDENT_TRIALS, IDENT_FRAMES, ID_BATCHES,
-# MJX_BATCHES, IK_SIZES.
+# Limits per part (seconds): T_IDENT, T_ID, T_IK, T_CHECKS, T_MJX; sizes: IDENT_TRIALS, IDENT_FRAMES, ID_BATCHES,
+# MJX_BATCHES, IK_SIZES, CHECK_BATCHES, MJX_VARIANTS.
 set -u
 out=${OUT:-gpu_out}
 mkdir -p "$out"
@@ -21,3 +21,7 @@ timeout "${T_ID:-50}" python3 benchmarks/inverse_dynamics.py --bench "$BENCH" --
 timeout "${T_IK:-30}" python3 benchmarks/inverse_kinematics.py --data "$HAMNER" \
     --sizes ${IK_SIZES:-10000 100000} --dtype float32 --repeats 1 --no-opensim --no-trial 2>&1 \
     | tee "$out/inverse_kinematics.txt"
+timeout "${T_CHECKS:-300}" python3 benchmarks/gpu_checks.py --bench "$BENCH" --batches ${CHECK_BATCHES:-1000000} \
+    --limit 130 2>&1 | tee "$out/gpu_checks.txt"
+timeout "${T_MJX:-300}" python3 benchmarks/mjx_contact.py --variants ${MJX_VARIANTS:-64 512} --duration 0.5 2>&1 \
+    | tee "$out/mjx_contact.txt"
