@@ -378,14 +378,12 @@ def _plot(path, t, applied, tau, floor, com, c_int, names, weight):
         ylabel="vertical floor force [BW]",
         title="Floor force of every variant (MJX contacts)",
     )
-    j = names.index("root_tz")
     ax[1, 0].semilogy(tt, np.abs(tau[i, :, :6]).max(-1) + 1e-18, label="root residual, with loads")
     ax[1, 0].semilogy(
         tt, np.abs(tau[i, :, 6:] - applied[i, :, 6:]).max(-1) + 1e-18, label="joint torque error"
     )
     ax[1, 0].set(xlabel="time [s]", ylabel="[N, N m]", title="jaxbio ID vs MJX, last variant")
     ax[1, 0].legend(fontsize=8)
-    del j
     ax[1, 1].plot(tt, com[i, :, 2], lw=2.5, alpha=0.4, label="CoM height, kinematics")
     ax[1, 1].plot(tt, c_int[i, :, 2], "k--", lw=1, label="integrated from the floor force")
     ax[1, 1].set(xlabel="time [s]", ylabel="[m]", title="CoM trajectory, last variant")
