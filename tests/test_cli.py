@@ -77,6 +77,7 @@ def test_plugins_are_registered_and_broken_ones_reported(monkeypatch, capsys):
     assert "jaxbio.cli_scale has no add_parser" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~35 s; the study itself is tested in test_seated_push.py
 def test_end_to_end_run_writes_the_output_folder(tmp_path, capsys):
     out = tmp_path / "results"
     assert cli.main(["run", str(CONFIG), "--out", str(out), *_sets(FAST)]) == 0

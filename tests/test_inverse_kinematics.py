@@ -127,6 +127,7 @@ def test_retract_is_identity_at_zero_and_keeps_unit_quaternions():
     np.testing.assert_allclose(np.linalg.norm(q2[7:11]), 1.0, atol=1e-14)
 
 
+@pytest.mark.slow  # ~10 s; the geometric Jacobian is checked against mj_jac in test_kinematics
 def test_tangent_jacobian_equals_velocity_recursion():
     # d x(retract(q, dv)) / d dv must be the marker velocity per unit qd: v_b + w_b x (x - p_b)
     skel = leg()
