@@ -17,8 +17,8 @@ on the feet, ``jaxbio.io.mjx_external_loads``), jaxbio's inverse dynamics must g
 - Newton's second law for the whole body: the floor force equals ``m (a_CoM - g)``, with the
   CoM acceleration from jaxbio's kinematics;
 - the CoM trajectory of the identification losses: the CoM integrated from the floor force
-  (MuJoCo's semi-implicit Euler, the integrator of the simulation) follows the CoM of the
-  kinematics.
+  (``jaxbio.identification.integrate_com``, the integrator of the CoM-trajectory
+  loss) follows the CoM of the kinematics.
 
 Outputs in ``--out``: ``summary.json``, ``trials.csv`` (one row per variant) and a figure.
 About 2-3 minutes on a 2-core CPU, mostly compilation.
@@ -71,6 +71,7 @@ def main(argv=None) -> dict:
     from mujoco import mjx
 
     import jaxbio
+    from jaxbio.identification import integrate_com
     from jaxbio.io import mjx_external_loads, to_mjcf
     from jaxbio.templates import foot_contact_spheres, whole_body_model
 
@@ -270,11 +271,10 @@ def main(argv=None) -> dict:
     newton_rms = np.sqrt((newton**2).sum(-1).mean(1))
     # 3. CoM integrated from the floor force by MuJoCo's semi-implicit Euler.
     acc = floor / mass + np.asarray(skel.gravity)
-    v_int = com_v[:, :1] + np.concatenate(
-        [np.zeros_like(acc[:, :1]), np.cumsum(acc[:, :-1] * args.dt, axis=1)], axis=1
-    )
-    c_int = com[:, :1] + np.concatenate(
-        [np.zeros_like(acc[:, :1]), np.cumsum(v_int[:, 1:] * args.dt, axis=1)], axis=1
+    c_int = np.asarray(
+        jax.vmap(integrate_com, in_axes=(0, 0, 0, None))(
+            jnp.asarray(acc), jnp.asarray(com[:, 0]), jnp.asarray(com_v[:, 0]), args.dt
+        )
     )
     com_err = np.abs(c_int - com).max(axis=(1, 2))
     stand = (q[:, :, 2] > 0.5 * q0[2]).all(axis=1)

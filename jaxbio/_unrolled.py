@@ -260,8 +260,6 @@ def _stage(*groups):
     exact and is not routed to the library kernels that a sum reduction goes to. The bodies'
     states and wrenches are staged, so each fusion computes one body's step.
     """
-    if _stage_mode() == "none":
-        return list(groups)  # benchmarking knob: leave the fusion decisions to XLA
     flat = [x for g in groups for x in g]
     for i, x in enumerate(flat):
         if not _const(x):
@@ -310,6 +308,7 @@ def rnea(skel, q, qd, qdd, loads: ExternalLoads | None = None, gravity: bool = T
                 f"the unrolled inverse dynamics supports Hinge, Slide, Ball and Free joints; "
                 f"`skel` has joint '{j.name}' of type {type(j).__name__}"
             )
+    stage = _stage_mode()  # which bodies' states and wrenches get materialisation points
     dtype = jnp.result_type(q, skel.mass)
     qs, qds, qdds = _traced(q), _traced(qd), _traced(qdd)
     mass = _scalars(skel.mass)
@@ -402,7 +401,7 @@ def rnea(skel, q, qd, qdd, loads: ExternalLoads | None = None, gravity: bool = T
                 acc_lin = _vadd(acc_lin, bias_lin)
             node.w, node.v = _vadd(w_b, vj_ang), _vadd(v_b, vj_lin)
             node.al, node.a = _vadd(al_b, acc_ang), _vadd(a_b, acc_lin)
-            if node.last and _stage_mode() == "all":
+            if node.last and stage == "all":
                 node.R, node.p, node.w, node.v, node.al, node.a = _stage(
                     node.R, node.p, node.w, node.v, node.al, node.a
                 )
@@ -433,7 +432,7 @@ def rnea(skel, q, qd, qdd, loads: ExternalLoads | None = None, gravity: bool = T
             nd.F, nd.N = _vsub(nd.F, fe), _vsub(nd.N, ne)
     # inward pass: children before parents (nodes are in topological order)
     for nd in reversed(nodes):
-        if nd.last:
+        if nd.last and stage != "none":
             nd.F, nd.N = _stage(nd.F, nd.N)
         if nd.parent >= 0:
             pn = nodes[nd.parent]

@@ -314,6 +314,7 @@ def to_mjcf(
         return " ".join(f"{float(x):.17g}" for x in np.ravel(np.asarray(a, dtype=np.float64)))
 
     spheres = _contact_spheres(skel, contacts, contact_radius, friction)
+    frictions = fmt([friction, 0.005, 0.0001])  # sliding, torsional, rolling
     g = np.asarray(skel.gravity, dtype=np.float64)
     if floor is not None:
         if not np.isfinite(floor):
@@ -347,7 +348,7 @@ def to_mjcf(
                 "zaxis": fmt(up),
                 "contype": "1",
                 "conaffinity": "2",
-                "friction": fmt([friction, 0.005, 0.0001]),
+                "friction": frictions,
                 "group": "0",
             },
         )
@@ -419,7 +420,7 @@ def to_mjcf(
                     "contype": "2",
                     "conaffinity": "1",
                     "mass": "0",
-                    "friction": fmt([friction, 0.005, 0.0001]),
+                    "friction": frictions,
                     "group": "2",
                 },
             )
@@ -473,6 +474,13 @@ def _mujoco_body_ids(names_to_id, skel) -> np.ndarray:
     return np.asarray(ids)
 
 
+def _cfrc_loads(cfrc, point):
+    """One load per body from MuJoCo's ``cfrc_ext`` rows (torque, force) about ``point``."""
+    from ..loads import ExternalLoads
+
+    return ExternalLoads(tuple(range(cfrc.shape[0])), cfrc[:, 3:], point, cfrc[:, :3])
+
+
 def mujoco_external_loads(model, data, skel: Skeleton):
     """The external wrenches MuJoCo applies to each body at one instant, as jaxbio loads.
 
@@ -496,8 +504,6 @@ def mujoco_external_loads(model, data, skel: Skeleton):
     """
     import mujoco
 
-    from ..loads import ExternalLoads
-
     if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
         raise TypeError(
             f"`model`, `data` must be a mujoco.MjModel and its mujoco.MjData, got "
@@ -505,9 +511,9 @@ def mujoco_external_loads(model, data, skel: Skeleton):
         )
     ids = _mujoco_body_ids(lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n), skel)
     mujoco.mj_rnePostConstraint(model, data)
-    cf = np.array(data.cfrc_ext[ids])
-    point = np.array(data.subtree_com[model.body_rootid[ids]])
-    return ExternalLoads(tuple(range(len(ids))), cf[:, 3:], point, cf[:, :3])
+    return _cfrc_loads(
+        np.array(data.cfrc_ext[ids]), np.array(data.subtree_com[model.body_rootid[ids]])
+    )
 
 
 def mjx_external_loads(model, data, skel: Skeleton):
@@ -526,8 +532,6 @@ def mjx_external_loads(model, data, skel: Skeleton):
     import mujoco
     from mujoco import mjx
 
-    from ..loads import ExternalLoads
-
     if not isinstance(model, mjx.Model):
         raise TypeError(
             f"`model` must be an mjx.Model, got {type(model).__name__} (for MuJoCo C use "
@@ -539,5 +543,4 @@ def mjx_external_loads(model, data, skel: Skeleton):
     # is deprecated there).
     impl = getattr(d, "_impl", None)
     cf = (impl.cfrc_ext if hasattr(impl, "cfrc_ext") else d.cfrc_ext)[ids]
-    point = d.subtree_com[np.asarray(model.body_rootid)[ids]]
-    return ExternalLoads(tuple(range(len(ids))), cf[:, 3:], point, cf[:, :3])
+    return _cfrc_loads(cf, d.subtree_com[np.asarray(model.body_rootid)[ids]])
