@@ -145,17 +145,10 @@ def main(argv=None) -> dict:
     mx = mjx.put_model(m)
 
     feet = [skel.body_names.index("r_foot"), skel.body_names.index("l_foot")]
-    mvec = jnp.asarray(skel.mass)
 
     def com_motion(q, qd, qdd):
         """Whole-body CoM position, velocity and acceleration from jaxbio's kinematics."""
-        kin = jaxbio.forward_kinematics(skel, q, qd, qdd)
-        r = jnp.einsum("bij,bj->bi", kin.rotation, jnp.asarray(skel.com))
-        w, al = kin.angular_velocity, kin.angular_acceleration
-        p = kin.position + r
-        v = kin.linear_velocity + jnp.cross(w, r)
-        a = kin.linear_acceleration + jnp.cross(al, r) + jnp.cross(w, jnp.cross(w, r))
-        return tuple(mvec @ x / mass for x in (p, v, a))
+        return jaxbio.center_of_mass_motion(skel, q, qd, qdd)
 
     def feedforward(q_ref, qd_ref, qdd_ref):
         """Joint torques of the reference by jaxbio's inverse dynamics, the floor force

@@ -93,6 +93,42 @@ def center_of_mass(
     return seg, com
 
 
+def center_of_mass_motion(
+    skel: Skeleton,
+    q: Float[Array, " nq"],
+    qd: Float[Array, " nv"],
+    qdd: Float[Array, " nv"] | None = None,
+) -> tuple[Float[Array, "3"], Float[Array, "3"], Float[Array, "3"] | None]:
+    """Whole-body centre of mass: position, velocity and acceleration (world frame).
+
+    From one forward pass: each segment CoM ``c_i`` (offset ``r_i`` from its body origin)
+    moves at ``v_i + w_i x r_i`` and accelerates at ``a_i + alpha_i x r_i + w_i x (w_i x r_i)``;
+    the whole-body values are their mass-weighted means. Times the body mass, the velocity
+    is the linear momentum and the acceleration the net external force less the weight
+    (Newton's law that the CoM-trajectory identification integrates).
+
+    Args:
+        skel: the skeleton.
+        q: configuration (nq,).
+        qd: generalised velocities (nv,).
+        qdd: generalised accelerations (nv,), optional.
+
+    Returns:
+        (com (3,) [m], com velocity (3,) [m/s], com acceleration (3,) [m/s^2] or None when
+        ``qdd`` is None).
+    """
+    kin = forward_kinematics(skel, q, qd, qdd)
+    r = _tree._v_matvec(kin.rotation, skel.com.astype(kin.position.dtype))
+    m = skel.mass.astype(kin.position.dtype)
+    mean = lambda x: (x * m[:, None]).sum(0) / m.sum()  # noqa: E731
+    w = kin.angular_velocity
+    c, v = mean(kin.position + r), mean(kin.linear_velocity + jnp.cross(w, r))
+    if qdd is None:
+        return c, v, None
+    a = kin.linear_acceleration + jnp.cross(kin.angular_acceleration, r)
+    return c, v, mean(a + jnp.cross(w, jnp.cross(w, r)))
+
+
 def marker_positions(skel: Skeleton, q: Float[Array, " nq"]) -> Float[Array, "nmarker 3"]:
     """World positions of the skeleton's markers [m], (nmarker, 3)."""
     check_q(skel, q)

@@ -369,3 +369,27 @@ def test_marker_velocity_jacobian_matches_mujoco():
             jacp = np.zeros((3, m.nv))
             mujoco.mj_jac(m, d, jacp, None, P[k], m.body(skel.body_names[b]).id)
             np.testing.assert_allclose(J[k], jacp, rtol=0, atol=1e-12)
+
+
+def test_center_of_mass_motion_matches_mujoco_and_finite_differences(mix):
+    m, skel, states, _, _ = mix
+    com_motion = jax.jit(jaxbio.center_of_mass_motion)
+    d = mujoco.MjData(m)
+    got = [com_motion(skel, *map(jnp.asarray, s)) for s in states]
+    for k in range(NSTATE):
+        q, qd, _ = states[k]
+        d.qpos[:], d.qvel[:] = q, qd
+        mujoco.mj_forward(m, d)
+        jacp = np.zeros((3, m.nv))
+        mujoco.mj_jacSubtreeCom(m, d, jacp, 0)
+        c, v, _ = got[k]
+        np.testing.assert_allclose(c, d.subtree_com[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(v, jacp @ qd, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(c, jaxbio.center_of_mass(skel, jnp.asarray(q))[1], atol=1e-14)
+    # the acceleration is the time derivative of the velocity along q(t)
+    i0, im, ip = 0, NSTATE, NSTATE + 1
+    a_fd = (np.asarray(got[ip][1]) - np.asarray(got[im][1])) / (2 * H_FD)
+    assert rel_err(got[i0][2], a_fd) < 5e-8
+    # without accelerations, none is returned
+    c, v, a = jaxbio.center_of_mass_motion(skel, *map(jnp.asarray, states[0][:2]))
+    assert a is None and v.shape == (3,)
