@@ -81,6 +81,15 @@ SCHEMA = Table(
         "synthetic": Table(
             {
                 "enabled": _opt(bool, False, "generate trials from a perturbed truth model"),
+                "generator": _opt(
+                    str,
+                    "kinematic",
+                    "how the trials are made consistent: 'kinematic' (the floating base "
+                    "integrated under the loads a root PD law asks for; every trial kind) or "
+                    "'mjx' (MuJoCo MJX forward simulation with foot-floor contact; standing "
+                    "kinds, template model)",
+                    choices=("kinematic", "mjx"),
+                ),
                 "seed": _opt(int, 0, "random seed"),
                 "trials": _opt(
                     list,
@@ -295,7 +304,39 @@ def load_config(path: str | os.PathLike, overrides=()) -> dict:
         raise ConfigError(
             ["exactly one of synthetic.enabled and opensim.enabled must be true"], str(path)
         )
+    if cfg["synthetic"]["enabled"] and cfg["synthetic"]["generator"] == "mjx":
+        _check_mjx(cfg, str(path))
     return cfg
+
+
+def _check_mjx(cfg, source: str) -> None:
+    """What the ``'mjx'`` generator needs of the model and the trials."""
+    from .identification.mjx_trials import STANDING_KINDS
+
+    mc, sc = cfg["model"], cfg["synthetic"]
+    errors = []
+    if mc["source"] != "template":
+        errors.append(
+            f"synthetic.generator: 'mjx' needs model.source = 'template' (its feet carry the "
+            f"contact spheres), got {mc['source']!r}"
+        )
+    bad = [k for k in sc["trials"] if k not in STANDING_KINDS]
+    if bad:
+        errors.append(
+            f"synthetic.trials: the 'mjx' generator simulates standing trials "
+            f"({', '.join(STANDING_KINDS)}), got {', '.join(bad)}"
+        )
+    if sorted(mc["contact_bodies"]) != ["l_foot", "r_foot"]:
+        errors.append(
+            f"model.contact_bodies: the 'mjx' generator records the feet, ['r_foot', 'l_foot'], "
+            f"got {mc['contact_bodies']}"
+        )
+    if cfg["precision"] != "float64":
+        errors.append(
+            f"precision: the 'mjx' generator simulates in float64, got {cfg['precision']!r}"
+        )
+    if errors:
+        raise ConfigError(errors, source)
 
 
 # ---- small writers ------------------------------------------------------------------------
@@ -492,12 +533,15 @@ def synthetic_data(cfg, base, say):
         syn.design(k, base, rng, amp=sc["excitation"], fmax=sc["excitation_hz"])
         for k in sc["trials"]
     ]
-    trials = syn.simulate(
-        truth.skeleton,
-        designs,
-        rate=sc["rate"],
-        contact_bodies=tuple(cfg["model"]["contact_bodies"]),
-    )
+    if sc["generator"] == "mjx":
+        trials = _mjx_trials(cfg, truth, designs, say)
+    else:
+        trials = syn.simulate(
+            truth.skeleton,
+            designs,
+            rate=sc["rate"],
+            contact_bodies=tuple(cfg["model"]["contact_bodies"]),
+        )
     out = []
     for tr in trials:
         if sc["noise"]:
@@ -518,6 +562,26 @@ def synthetic_data(cfg, base, say):
         f"{sum(len(t['time']) for t in out)} frames at {sc['rate']:g} Hz"
     )
     return truth, out
+
+
+def _mjx_trials(cfg, truth, designs, say):
+    """The ``[synthetic]`` trials simulated by MJX with foot-floor contact."""
+    from .identification import mjx_trials
+    from .templates import foot_contact_spheres, whole_body_model
+
+    mc, sc = cfg["model"], cfg["synthetic"]
+    _check_mjx(cfg, "config")
+    # sphere centres in the foot frames, from the template's heel and toe markers (the
+    # identification's markers may be the automatic ones)
+    contacts = foot_contact_spheres(whole_body_model(mc["body_mass"], mc["stature"], mc["sex"]))
+    return mjx_trials.simulate(
+        truth.skeleton,
+        designs,
+        contacts=contacts,
+        rate=sc["rate"],
+        contact_bodies=tuple(mc["contact_bodies"]),
+        say=say,
+    )
 
 
 def calibrate_joint_centres(cfg, base, trials, say, progress=True):
@@ -918,6 +982,8 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
     truth = None
     if cfg["synthetic"]["enabled"]:
         truth, trials = synthetic_data(cfg, base, say)
+        if cfg["synthetic"]["generator"] == "mjx":
+            summary["mjx_simulation"] = [{"trial": t["name"], **t["mjx"]} for t in trials]
     else:
         trials = opensim_trials(cfg, base, info, base_dir, say)
     skel = base
