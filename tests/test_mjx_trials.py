@@ -204,3 +204,22 @@ def test_lead_in_starts_at_rest_and_meets_the_motion_smoothly():
     conj = np.array([1.0, -1.0, -1.0, -1.0])
     dq = np.asarray(sp.quat_multiply(conj * qo[0, k - 1, 3:7], qo[0, k + 1, 3:7]))
     np.testing.assert_allclose(2 * dq[1:] / (2 * dt), qdo[0, k, 3:6], rtol=1e-4, atol=1e-6)
+
+
+def test_second_difference_ignores_the_padding_after_a_trial():
+    from jaxbio.identification.mjx_trials import _second_difference
+
+    h = 1e-3
+    t = np.arange(300) * h
+    x = np.stack([np.sin(5 * t), np.sin(5 * t)], 0)[..., None]  # (2, T, 1)
+    x[1, 200:] = x[1, 199]  # the second trial is 200 frames, padded with its last pose
+    d1, d2 = _second_difference(x, h, [300, 200])
+    exact2 = -25 * np.sin(5 * t)
+    np.testing.assert_allclose(d2[0, 1:-1, 0], exact2[1:-1], atol=1e-4)
+    # the last frame of the short trial carries no kink from the padding
+    np.testing.assert_allclose(d2[1, :199, 0], d2[0, :199, 0], atol=1e-12)
+    np.testing.assert_allclose(d2[1, 199, 0], exact2[199], atol=0.1)
+    # (taken as 300 frames, the padding's kink would be an acceleration of ~1e3)
+    assert abs(_second_difference(x, h)[1][1, 199, 0]) > 1e3
+    np.testing.assert_array_equal(d1[1, 200:], 0.0)
+    np.testing.assert_array_equal(d2[1, 200:], 0.0)

@@ -97,12 +97,24 @@ def _leg_joints(skel: Skeleton, foot: str) -> list[int]:
     return sorted(out)
 
 
-def _second_difference(x, h):
-    """Central first and second differences along axis 1, (N, T, ...); ends copied inwards."""
-    d1 = np.gradient(x, h, axis=1)
-    d2 = np.empty_like(x)
-    d2[:, 1:-1] = (x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]) / (h * h)
-    d2[:, 0], d2[:, -1] = d2[:, 1], d2[:, -2]
+def _second_difference(x, h, lengths=None):
+    """Central first and second differences along axis 1 of ``x`` (N, T, ...).
+
+    Trial ``n`` is ``lengths[n]`` frames long (all ``T`` by default): its last frame takes the
+    second difference of the one before (the frames after it are padding, at rest), the
+    first frame likewise.
+    """
+    N, T = x.shape[:2]
+    lengths = [T] * N if lengths is None else list(lengths)
+    d1 = np.zeros_like(x)
+    d2 = np.zeros_like(x)
+    for n, L in enumerate(lengths):
+        y = x[n, :L]
+        a = np.empty_like(y)
+        a[1:-1] = (y[2:] - 2 * y[1:-1] + y[:-2]) / (h * h)
+        a[0], a[-1] = a[1], a[-2]
+        v = np.gradient(y, h, axis=0)
+        d1[n, :L], d2[n, :L] = v, a
     return d1, d2
 
 
@@ -325,7 +337,7 @@ def _plant_and_balance(skel, q, qd, qdd, lengths, contacts, contact_bodies, radi
                 f"far"
             )
         for idx_q, idx_v in ((np.arange(3), np.arange(3)), (lq, lv)):
-            d1, d2 = _second_difference(q[..., idx_q], dt)
+            d1, d2 = _second_difference(q[..., idx_q], dt, lengths)
             qd[..., idx_v], qdd[..., idx_v] = d1, d2
         F, P, M = (np.asarray(x).reshape(N, T, 3) for x in wrench_b(flat(q), flat(qd), flat(qdd)))
         cop, free = _floor_wrench(F, P, M, 0.0)
