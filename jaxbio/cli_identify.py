@@ -662,6 +662,13 @@ def prepare_kinematics(cfg, skel, trials, say, q_init=None):
             qd, qdd = pre.differentiate(skel, q, rate)
         d = dict(tr)
         d.update(q=q, qd=qd, qdd=qdd, force=force, cop=cop, moment=moment)
+        if "true_force" in tr and fc > 0 and not true_kin:
+            # the true force in the band the analysis keeps (the measured forces are low-passed
+            # alike): the ML estimate is also compared with it
+            tf = np.asarray(tr["true_force"])
+            d["true_force_lowpass"] = pre.lowpass(tf.reshape(len(tf), -1), rate, fc).reshape(
+                tf.shape
+            )
         out.append(_trim(d, cfg["preprocess"]["trim"]))
     how = (
         "the generator's q, qd, qdd and loads"
@@ -1257,6 +1264,23 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
                 row["within_2se"] = (
                     float(np.mean(np.abs(est - ref)[on] <= 2 * s_k[on])) if on.any() else None
                 )
+            # the other reading of the reference: the true force in the analysis band
+            # (synthetic), or the measured force before the low-pass (recorded)
+            fc = cfg["preprocess"]["cutoff"]
+            for key, label in (
+                ("true_force_lowpass", f"true force, {fc:g} Hz low-pass"),
+                ("measured_force_raw", "measured force, not low-passed"),
+            ):
+                if key in tr:
+                    ref2 = np.asarray(tr[key])[:, :, ml].sum(-1)
+                    peak2 = float(np.max(np.abs(ref2)))
+                    rms2 = _rms(est - ref2)
+                    row["also"] = {
+                        "reference": label,
+                        "rms_N": rms2,
+                        "peak_N": peak2,
+                        "rms_pct_of_peak": 100 * rms2 / max(peak2, 1e-9),
+                    }
             rows.append(row)
         out["ml_force"] = rows
     if truth is not None:
@@ -1577,6 +1601,12 @@ def results_table(summary: dict) -> str:
                 f"; SE {row['se_rms_N']:.2f} N RMS, {100 * row['within_2se']:.0f} % of frames "
                 "within 2 SE"
                 if row.get("within_2se") is not None
+                else ""
+            )
+            + (
+                f"; against the {row['also']['reference']}: {row['also']['rms_N']:.2f} N = "
+                f"{row['also']['rms_pct_of_peak']:.1f} % of its peak {row['also']['peak_N']:.1f} N"
+                if "also" in row
                 else ""
             )
         )

@@ -88,6 +88,9 @@ def test_identify_summary_reports_improvement_and_calibrated_ml_force(run):
     (ml,) = s["ml_force"]
     assert ml["reference"] == "true_force"
     assert ml["rms_pct_of_peak"] < 10.0
+    # also against the truth in the analysis band (12 Hz low-pass, as the measured forces)
+    assert ml["also"]["reference"] == "true force, 12 Hz low-pass"
+    assert 0 < ml["also"]["rms_N"] and abs(ml["also"]["peak_N"] / ml["peak_N"] - 1) < 0.2
     # the 2-SE band of the total ML force holds the truth, and it is not uselessly wide
     assert ml["within_2se"] >= 0.9
     assert ml["se_rms_N"] < 0.2 * ml["peak_N"]
