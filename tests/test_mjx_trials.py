@@ -223,3 +223,33 @@ def test_second_difference_ignores_the_padding_after_a_trial():
     assert abs(_second_difference(x, h)[1][1, 199, 0]) > 1e3
     np.testing.assert_array_equal(d1[1, 200:], 0.0)
     np.testing.assert_array_equal(d2[1, 200:], 0.0)
+
+
+@pytest.mark.slow
+def test_identify_on_an_mjx_trial_end_to_end(tmp_path):
+    import json
+
+    from jaxbio.cli import main
+
+    cfg = tmp_path / "mjx.toml"
+    cfg.write_text(
+        'precision = "float64"\n'
+        '[model]\nsource = "template"\nbody_mass = 70.0\nstature = 1.70\nmarkers = "auto"\n'
+        'contact_bodies = ["r_foot", "l_foot"]\n'
+        '[synthetic]\nenabled = true\ngenerator = "mjx"\nseed = 2\ntrials = ["stand"]\n'
+        "rate = 250.0\n"
+        "[kinematics]\njoint_centres = false\n"
+        "[identify]\nestimate_ml = true\n"
+        '[optimiser]\nname = "lm"\nsteps = 6\n'
+        "[output]\nplots = false\n"
+    )
+    out = tmp_path / "out"
+    assert main(["identify", str(cfg), "--out", str(out), "-q"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    (sim,) = s["mjx_simulation"]
+    assert sim["trial"] == "stand" and sim["feet_motion_max_m"] < 0.003
+    assert sim["tracking_error_max_deg"] < 5.0
+    (ml,) = s["ml_force"]
+    assert ml["reference"] == "true_force" and ml["also"]["reference"].startswith("true force")
+    # the standing trial's ML force is estimated to within a fifth of its peak, inside its SE
+    assert ml["also"]["rms_pct_of_peak"] < 20.0 and ml["within_2se"] > 0.8
