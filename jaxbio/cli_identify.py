@@ -570,7 +570,6 @@ def _mjx_trials(cfg, truth, designs, say):
     from .templates import foot_contact_spheres, whole_body_model
 
     mc, sc = cfg["model"], cfg["synthetic"]
-    _check_mjx(cfg, "config")
     # sphere centres in the foot frames, from the template's heel and toe markers (the
     # identification's markers may be the automatic ones)
     contacts = foot_contact_spheres(whole_body_model(mc["body_mass"], mc["stature"], mc["sex"]))

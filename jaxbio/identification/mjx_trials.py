@@ -162,17 +162,15 @@ def _lead_in(q, qd, qdd, ns: int, nl: int, dt: float):
     v0, a0 = qd[:, 0, None], qdd[:, 0, None]
     end = np.concatenate([q[:, 0, :3], np.zeros_like(q[:, 0, :3]), q[:, 0, 7:]], -1)[:, None]
     begin = end - 0.5 * span * v0
-    s_ = (np.arange(nl + 1) / (nl + 1.0))[None, :, None]
-    h0 = 1 - 10 * s_**3 + 15 * s_**4 - 6 * s_**5  # value 1 at s = 0; h1 = 1 - h0
-    hv = -4 * s_**3 + 7 * s_**4 - 3 * s_**5  # slope 1 at s = 1
-    ha = 0.5 * (s_**3 - 2 * s_**4 + s_**5)  # curvature 1 at s = 1
-    x = end + h0 * (begin - end) + hv * span * v0 + ha * span**2 * a0
-    dx = ((-30 * s_**2 + 60 * s_**3 - 30 * s_**4) * (begin - end)
-          + (-12 * s_**2 + 28 * s_**3 - 15 * s_**4) * span * v0
-          + 0.5 * (3 * s_**2 - 8 * s_**3 + 5 * s_**4) * span**2 * a0) / span  # fmt: skip
-    ddx = ((-60 * s_ + 180 * s_**2 - 120 * s_**3) * (begin - end)
-           + (-24 * s_ + 84 * s_**2 - 60 * s_**3) * span * v0
-           + 0.5 * (6 * s_ - 24 * s_**2 + 20 * s_**3) * span**2 * a0) / span**2  # fmt: skip
+    # p(u) = begin + c3 u^3 + c4 u^4 + c5 u^5 on u in [0, 1]: at rest at u = 0; at u = 1 the
+    # end value, slope v0 span and curvature a0 span^2
+    A = np.array([[1.0, 1.0, 1.0], [3.0, 4.0, 5.0], [6.0, 12.0, 20.0]])
+    rhs = np.stack([end - begin, v0 * span, a0 * span**2])
+    coef = [begin, 0.0, 0.0, *np.einsum("ij,j...->i...", np.linalg.inv(A), rhs)]
+    u = (np.arange(nl + 1) / (nl + 1.0))[None, :, None]
+    x = sum(c * u**k for k, c in enumerate(coef))
+    dx = sum(k * c * u ** (k - 1) for k, c in enumerate(coef) if k >= 1) / span
+    ddx = sum(k * (k - 1) * c * u ** (k - 2) for k, c in enumerate(coef) if k >= 2) / span**2
     rot = jax.vmap(jax.vmap(lambda q0, r: sp.quat_integrate(q0, r, jnp.ones((), r.dtype))))
     quat = np.asarray(
         rot(jnp.asarray(np.repeat(q[:, :1, 3:7], nl + 1, 1)), jnp.asarray(x[..., 3:6]))
@@ -226,6 +224,7 @@ def _plant_and_balance(skel, q, qd, qdd, lengths, contacts, contact_bodies, radi
     import jax
     import jax.numpy as jnp
 
+    from .. import spatial as sp
     from ..dynamics import inverse_dynamics
     from ..kinematics import center_of_mass, forward_kinematics
     from ..loads import ExternalLoads
@@ -267,8 +266,7 @@ def _plant_and_balance(skel, q, qd, qdd, lengths, contacts, contact_bodies, radi
         out = []
         for k, b in enumerate(feet):
             E = R[k].T @ kin.rotation[b]
-            rot = 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-            out += [kin.position[b] - p[k], rot]
+            out += [kin.position[b] - p[k], sp.vee(E)]
         return jnp.concatenate(out)
 
     def ik_batch(steps):
@@ -497,7 +495,7 @@ def simulate(
 
     xml = to_mjcf(
         skel,
-        contacts={b: contacts[b] for b in contacts},
+        contacts=contacts,
         contact_radius=radius,
         floor=0.0,
         friction=friction,
@@ -530,18 +528,8 @@ def simulate(
     m.dof_damping[6:] = kd
     mx = mjx.put_model(m)
 
-    # Start pose: the designed one, lowered or raised so that the lowest sphere of the feet
-    # sits 1 mm into the floor (about the contacts' rest).
-    qs = q_ref[:, 0].copy()
-    for k in range(qs.shape[0]):
-        kin0 = forward_kinematics(skel, jnp.asarray(qs[k]))
-        low = []
-        for b, pts in contacts.items():
-            j = skel.body_index(b)
-            R, o = np.asarray(kin0.rotation[j]), np.asarray(kin0.position[j])
-            low.append((o[2] + (R @ np.asarray(pts).T)[2]).min() - radius)
-        qs[k, 2] -= min(low) + 0.001
-    qs0 = jnp.asarray(qs)
+    # start pose: the first planted one (its lowest spheres 1 mm into the floor)
+    qs0 = jnp.asarray(q_ref[:, 0])
     qd0 = jnp.asarray(qd_ref[:, 0])
     kp_j, kd_j = jnp.asarray(kp), jnp.asarray(kd)
     pick = np.asarray(cb)
