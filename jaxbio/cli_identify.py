@@ -1446,8 +1446,45 @@ def _write_outputs(cfg, out, model_path, dyn, pm, summary, trials, batch, before
         "# identified segment parameters (SI units, body frames)\n" + to_toml(params),
     )
     _atomic_write(out / "summary.json", json.dumps(_jsonable(summary), indent=1))
+    if cfg["identify"]["estimate_ml"]:
+        _atomic_write(out / "ml_force.csv", ml_force_csv(cfg, dyn, trials, after))
     if cfg["output"]["plots"]:
         _plots(cfg, out, dyn, pm, summary, trials, batch, before, after, kin_sol)
+
+
+def ml_force_csv(cfg, dyn, trials, after) -> str:
+    """The estimated ML ground reaction, frame by frame, as CSV text.
+
+    One row per trial frame: trial name, time, the estimate per contact body and their
+    total (N, along ``identify.ml_axis`` of the ground frame), the total's standard error
+    (empty where the data gave none), and the reference forces the trial carries (true or
+    measured, and their second reading; empty where absent).
+    """
+    import csv
+    import io
+
+    ml = cfg["identify"]["ml_axis"]
+    bodies = list(cfg["model"]["contact_bodies"])
+    f_a = after[3]
+    tse = None if dyn.uncertainty is None else dyn.uncertainty.ml_total_se
+    refs = ("true_force", "true_force_lowpass", "measured_force", "measured_force_raw")
+    buf = io.StringIO()
+    wr = csv.writer(buf, lineterminator="\n")
+    wr.writerow(
+        ["trial", "time_s", *(f"estimate_{b}_N" for b in bodies), "estimate_total_N"]
+        + ["estimate_total_se_N", *(f"{r}_total_N" for r in refs)]
+    )
+    for k, tr in enumerate(trials):
+        n = len(tr["time"])
+        est = np.asarray(f_a[k, :n, :, ml])
+        ref = {r: np.asarray(tr[r])[:, :, ml].sum(-1) for r in refs if r in tr}
+        for i in range(n):
+            row = [tr["name"], f"{float(tr['time'][i]):.6f}"]
+            row += [f"{v:.6g}" for v in est[i]] + [f"{est[i].sum():.6g}"]
+            row.append("" if tse is None else f"{float(tse[k, i]):.6g}")
+            row += [f"{ref[r][i]:.6g}" if r in ref else "" for r in refs]
+            wr.writerow(row)
+    return buf.getvalue()
 
 
 def _jsonable(x):

@@ -61,6 +61,7 @@ def test_identify_runs_and_writes_every_output(run):
         "com_trajectory.png",
         "ml_force.png",
         "parameters.png",
+        "ml_force.csv",
     ):
         assert (out / name).stat().st_size > 0, name
     assert cfg.read_text() == CONFIG  # the input is left as it was
@@ -95,6 +96,27 @@ def test_identify_summary_reports_improvement_and_calibrated_ml_force(run):
     assert ml["within_2se"] >= 0.9
     assert ml["se_rms_N"] < 0.2 * ml["peak_N"]
     assert s["truth_errors"]["targets"]["mass_coverage_2se"] >= 0.8
+
+
+def test_ml_force_csv_holds_the_estimate_that_the_summary_scores(run):
+    import csv
+
+    _, _, out = run
+    rows = list(csv.DictReader((out / "ml_force.csv").open()))
+    s = json.loads((out / "summary.json").read_text())
+    (ml,) = s["ml_force"]
+    assert {r["trial"] for r in rows} == {ml["trial"]}
+    t = np.array([float(r["time_s"]) for r in rows])
+    assert np.all(np.diff(t) > 0)
+    est = np.array([[float(r["estimate_r_foot_N"]), float(r["estimate_l_foot_N"])] for r in rows])
+    total = np.array([float(r["estimate_total_N"]) for r in rows])
+    np.testing.assert_allclose(est.sum(1), total, rtol=1e-5, atol=1e-3)
+    ref = np.array([float(r["true_force_total_N"]) for r in rows])
+    rms = np.sqrt(np.mean((total - ref) ** 2))
+    np.testing.assert_allclose(rms, ml["rms_N"], rtol=1e-4)
+    se = np.array([float(r["estimate_total_se_N"]) for r in rows])
+    np.testing.assert_allclose(np.sqrt(np.mean(se**2)), ml["se_rms_N"], rtol=1e-4)
+    assert all(r["measured_force_total_N"] == "" for r in rows)  # synthetic: no measurement
 
 
 def test_existing_output_is_not_overwritten_without_the_flag(run, capsys):
