@@ -141,6 +141,14 @@ SCHEMA = Table(
                     "split the range into trials of this length [s] (0: one)",
                     minimum=0.0,
                 ),
+                "split_in_flight": _opt(
+                    bool,
+                    True,
+                    "move each trial boundary into the nearest flight phase (no contact "
+                    "loaded) within min(0.25 s, segments/4), where the ML force is known to "
+                    "be zero: at a boundary inside stance it is nearly collinear with the "
+                    "trial's initial CoM velocity",
+                ),
                 "unmeasured_support": _opt(
                     str,
                     "drop",
@@ -1109,12 +1117,21 @@ def opensim_trials(cfg, base, info, base_dir: Path, say):
             spans = [(0, T)]
     seg = oc["segments"]
     n = T if seg <= 0 else max(int(round(seg / (times[1] - times[0]))), 8)
+    search = int(round(min(0.25, seg / 4) * rate)) if oc["split_in_flight"] and seg > 0 else 0
+    free = ~(contact > 0).any(axis=1)
     trials = []
     for s0, s1 in spans:
         if s1 - s0 < 8:
             continue
-        for a in range(s0, s1 - 7, n):
-            sl = slice(a, min(a + n, s1))
+        bounds = split_points(s0, s1, n, free, search)
+        if bounds[0] > s0 or bounds[-1] < s1:
+            say(
+                f"opensim: {times[s0]:.3f}-{times[s1 - 1]:.3f} s split at flight phases; "
+                f"left out: {bounds[0] - s0} frame(s) before the first flight and "
+                f"{s1 - bounds[-1]} after the last"
+            )
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            sl = slice(a, b)
             trials.append(
                 {
                     "time": times[sl] - times[sl][0],
@@ -1182,6 +1199,42 @@ def unmeasured_support(skel, q, rate, force, *, deficit=0.5, min_duration=0.1):
         if b - a >= n:
             flag[max(a - n // 2, 0) : b + n // 2] = True
     return flag, short
+
+
+def split_points(s0: int, s1: int, n: int, free, search: int) -> list[int]:
+    """Trial boundaries for frames ``s0:s1``, about every ``n`` frames.
+
+    With ``search > 0``, each boundary (the span's ends included) moves to the middle of the
+    run of ``free`` frames (flight: no contact loaded) nearest to it within ``search``
+    frames, where there is one; the span's ends move only inwards. Boundaries closer than 8
+    frames are merged. Returns the increasing boundary indices; trials are
+    ``range(b[k], b[k + 1])``.
+    """
+    free = np.asarray(free, bool)
+    nominal = [*range(s0, s1 - 7, n), s1]
+    runs = [(a + s0, b + s0) for a, b in _runs(free[s0:s1])] if search > 0 else []
+    out = []
+    for p in nominal:
+        best = p
+        lo, hi = max(s0, p - search), min(s1, p + search)
+        cands = [(a + b) // 2 for a, b in runs if a < hi and b > lo]
+        cands = [min(max(c, lo), hi) for c in cands]
+        if p == s1:
+            # the end boundary is exclusive: the middle flight frame stays in the last trial
+            cands = [min(c + 1, s1) for c in cands]
+        if cands:
+            best = min(cands, key=lambda c: (abs(c - p), c))
+        out.append(best)
+    kept = [out[0]]
+    for b in out[1:-1]:
+        if b - kept[-1] >= 8:
+            kept.append(b)
+    end = out[-1]
+    while len(kept) > 1 and end - kept[-1] < 8:
+        kept.pop()
+    if end - kept[-1] < 8:  # the whole span is shorter than a trial after the moves
+        return [s0, s1]
+    return kept + [end]
 
 
 def _runs(mask):

@@ -200,3 +200,35 @@ def test_free_bodies_that_the_model_lacks_are_refused(tmp_path, capsys):
     assert "identify.bodies: no body named 'trunk'" in err and "'pelvis'" not in err
     assert "pelvis" in err  # the model's bodies are listed
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_recorded_running_is_split_into_trials_at_flight_phases(shared_data):
+    from pathlib import Path
+
+    from jaxbio import cli_identify as ci
+
+    cfg_path = Path(__file__).resolve().parents[1] / "configs" / "identify_running.toml"
+    if not (shared_data / "opensim_hamner2010_running").is_dir():
+        pytest.skip("Hamner running data not found")
+    msgs = []
+    trials = {}
+    for on in (True, False):
+        cfg = ci.load_config(cfg_path, [f"opensim.split_in_flight={str(on).lower()}"])
+        base, info, _ = ci._load_model(cfg, cfg_path.parent)
+        trials[on] = ci.opensim_trials(cfg, base, info, cfg_path.parent, msgs.append)
+    rate = 1.0 / (trials[False][0]["time"][1] - trials[False][0]["time"][0])
+    # the plain split: trials of 1.5 s, some of them starting in stance
+    assert all(abs(len(t["time"]) / rate - 1.5) < 0.02 for t in trials[False][:-1])
+    assert any(t["contact"][0].any() for t in trials[False][1:])
+    # moved: every trial starts and ends in flight (no contact loaded), within 0.25 s of the
+    # plain boundaries, and the trials are consecutive frames of the recording
+    moved = trials[True]
+    assert len(moved) == len(trials[False])
+    for t in moved:
+        assert not t["contact"][0].any() and not t["contact"][-1].any(), t["name"]
+        assert abs(len(t["time"]) / rate - 1.5) < 0.5
+    starts = [float(t["name"].split("[")[1][:-2]) for t in moved]
+    for a, b in zip(moved[:-1], starts[1:], strict=True):
+        a0 = float(a["name"].split("[")[1][:-2])
+        assert abs(a0 + len(a["time"]) / rate - b) < 0.01
+    assert any("split at flight phases" in m for m in msgs)

@@ -709,3 +709,30 @@ def test_unmeasured_support_is_found_where_a_foot_is_off_the_plates(mini):
     assert not flag.any()
     expect = short0 + force[..., 2].sum(1) / weight - 1.0  # the same motion, less g
     np.testing.assert_allclose(short[2:-2], expect[2:-2], atol=1e-6)
+
+
+def test_trial_boundaries_move_into_the_nearest_flight_phase():
+    from jaxbio.cli_identify import split_points
+
+    # running-like contact: 6 frames of flight every 40 frames, starting at frame 20
+    free = np.zeros(600, bool)
+    for a in range(20, 600, 40):
+        free[a : a + 6] = True
+    b = split_points(0, 600, 90, free, 15)
+    assert b[0] == 0  # no flight within 15 frames of the start: it stays
+    assert np.all(np.diff(b) >= 8)
+    for k in b[1:-1]:
+        assert free[k], k  # every inner boundary: the first frame of a trial is in flight
+        assert free[k - 1] or free[k + 1]  # inside the flight run, not at a stance edge
+    assert free[b[-1] - 1]  # the last trial ends in flight
+    nominal = [0, 90, 180, 270, 360, 450, 540, 600]
+    assert len(b) == len(nominal)
+    assert max(abs(x - y) for x, y in zip(b, nominal, strict=True)) <= 15
+    # without the search, or without flight, the nominal split
+    assert split_points(0, 600, 90, free, 0) == nominal
+    assert split_points(0, 600, 90, np.zeros(600, bool), 15) == nominal
+    # the span's start moves only forwards, its end only backwards
+    b = split_points(25, 590, 90, free, 15)
+    assert b[0] >= 25 and b[-1] <= 590
+    # a span shorter than two minimal trials stays whole
+    assert split_points(0, 12, 90, np.ones(12, bool), 15) == [0, 12]

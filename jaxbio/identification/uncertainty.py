@@ -262,29 +262,7 @@ def gauss_newton(
             ]
         )
         if "ml" in theta["trial"] and trials.estimate_ml:
-            t0 = jax.tree_util.tree_map(lambda x: x[0], theta["trial"])
-            _, unr = jax.flatten_util.ravel_pytree(t0)
-            # position of the ml coefficients in the per-trial vector
-            probe = jax.tree_util.tree_map(jnp.zeros_like, t0)
-            probe["ml"] = jnp.arange(probe["ml"].size, dtype=float).reshape(probe["ml"].shape) + 1
-            pv = np.asarray(jax.flatten_util.ravel_pytree(probe)[0])
-            C, K = t0["ml"].shape
-            idx = np.zeros((C, K), int)
-            for pos, val in enumerate(pv):
-                if val > 0:
-                    idx.flat[int(val) - 1] = pos
-            basis = np.asarray(trials.basis)
-            cont = np.asarray(trials.ml_weight)
-            ml_se = np.zeros((B, trials.nframe, C))
-            ml_total_se = np.zeros((B, trials.nframe))
-            for k in range(B):
-                # d force[t, c] / d coef[c, :] = cont[t, c] * basis[t, :]
-                G = cont[k][:, :, None] * basis[k][:, None, :]  # (T, C, K)
-                Ck = trial_cov[k][np.ix_(idx.ravel(), idx.ravel())].reshape(C, K, C, K)
-                var_c = np.einsum("tci,cicj,tcj->tc", G, Ck, G)
-                ml_se[k] = np.sqrt(np.clip(var_c, 0, None))
-                var_sum = np.einsum("tci,cidj,tdj->t", G, Ck, G)
-                ml_total_se[k] = np.sqrt(np.clip(var_sum, 0, None))
+            ml_se, ml_total_se = ml_force_se(theta["trial"], trials, trial_cov)
     return Uncertainty(
         names=names,
         value=value,
@@ -300,3 +278,37 @@ def gauss_newton(
         ml_total_se=ml_total_se,
         cov=cov_p,
     )
+
+
+def ml_force_se(theta_trial: dict, trials: TrialBatch, trial_cov) -> tuple:
+    """SE of the estimated ML force per contact (B, T, C) and of its total (B, T) [N].
+
+    Args:
+        theta_trial: the per-trial parameters (their layout locates the spline coefficients).
+        trials: the data (basis and per-frame multipliers of the ML splines).
+        trial_cov: covariance of each trial's flattened parameters (B, n_t, n_t).
+    """
+    t0 = jax.tree_util.tree_map(lambda x: x[0], theta_trial)
+    # position of the ml coefficients in the per-trial vector
+    probe = jax.tree_util.tree_map(jnp.zeros_like, t0)
+    probe["ml"] = jnp.arange(probe["ml"].size, dtype=float).reshape(probe["ml"].shape) + 1
+    pv = np.asarray(jax.flatten_util.ravel_pytree(probe)[0])
+    C, K = t0["ml"].shape
+    idx = np.zeros((C, K), int)
+    for pos, val in enumerate(pv):
+        if val > 0:
+            idx.flat[int(val) - 1] = pos
+    basis = np.asarray(trials.basis)
+    cont = np.asarray(trials.ml_weight)
+    B = trials.ntrial
+    ml_se = np.zeros((B, trials.nframe, C))
+    ml_total_se = np.zeros((B, trials.nframe))
+    for k in range(B):
+        # d force[t, c] / d coef[c, :] = cont[t, c] * basis[t, :]
+        G = cont[k][:, :, None] * basis[k][:, None, :]  # (T, C, K)
+        Ck = np.asarray(trial_cov[k])[np.ix_(idx.ravel(), idx.ravel())].reshape(C, K, C, K)
+        var_c = np.einsum("tci,cicj,tcj->tc", G, Ck, G)
+        ml_se[k] = np.sqrt(np.clip(var_c, 0, None))
+        var_sum = np.einsum("tci,cidj,tdj->t", G, Ck, G)
+        ml_total_se[k] = np.sqrt(np.clip(var_sum, 0, None))
+    return ml_se, ml_total_se
