@@ -225,9 +225,8 @@ def _plant_and_balance(skel, q, qd, qdd, lengths, contacts, contact_bodies, radi
     import jax.numpy as jnp
 
     from .. import spatial as sp
-    from ..dynamics import inverse_dynamics
     from ..kinematics import center_of_mass, forward_kinematics
-    from ..loads import ExternalLoads
+    from .losses import body_motion, momentum_residual
 
     if len(contact_bodies) != 2:
         raise ValueError(f"`contact_bodies`: two feet expected, got {list(contact_bodies)}")
@@ -286,16 +285,13 @@ def _plant_and_balance(skel, q, qd, qdd, lengths, contacts, contact_bodies, radi
     ik_first, ik_next = ik_batch(8), ik_batch(3)
 
     def wrench(qq, v, a):
-        tau0 = inverse_dynamics(skel, qq, v, a).tau[:6]
-        p = forward_kinematics(skel, qq).position[0]
-
-        def unit(w):
-            lo_ = ExternalLoads((0,), w[None, :3], p[None], w[None, 3:])
-            return inverse_dynamics(skel, qq, v, a, lo_).tau[:6]
-
-        A = tau0[:, None] - jax.vmap(unit)(jnp.eye(6, dtype=qq.dtype)).T
-        W = jnp.linalg.solve(A, tau0)
-        return W[:3], p, W[3:]
+        # the external wrench the motion needs: the whole-body momentum rates less gravity
+        # (force, and moment about the root's origin), which zero the root's generalised
+        # forces of inverse dynamics
+        mo = body_motion(skel, qq, v, a)
+        z = jnp.zeros((1, 3), qq.dtype)
+        W = momentum_residual(skel, mo, z, z, z, 0)
+        return W[:3], mo.p[0], W[3:]
 
     wrench_b = jax.jit(jax.vmap(wrench))
     comz = jax.jit(jax.vmap(lambda x: center_of_mass(skel, x)[1][2]))
