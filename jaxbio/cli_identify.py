@@ -1286,6 +1286,7 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
     # ML force: estimate vs measured (or true)
     if cfg["identify"]["estimate_ml"]:
         rows = []
+        pooled = {"est": [], "ref": [], "ref2": [], "inside": []}
         for k, tr in enumerate(trials):
             n = len(tr["time"])
             est = f_a[k, :n, :, ml].sum(-1)
@@ -1297,6 +1298,8 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
             if ref_key is None:
                 continue
             ref = np.asarray(tr[ref_key])[:, :, ml].sum(-1)
+            pooled["est"].append(est)
+            pooled["ref"].append(ref)
             peak = float(np.max(np.abs(ref)))
             rms = _rms(est - ref)
             row = {
@@ -1316,6 +1319,7 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
                 row["within_2se"] = (
                     float(np.mean(np.abs(est - ref)[on] <= 2 * s_k[on])) if on.any() else None
                 )
+                pooled["inside"].append((np.abs(est - ref) <= 2 * s_k)[on])
             # the other reading of the reference: the true force in the analysis band
             # (synthetic), or the measured force before the low-pass (recorded)
             fc = cfg["preprocess"]["cutoff"]
@@ -1325,6 +1329,7 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
             ):
                 if key in tr:
                     ref2 = np.asarray(tr[key])[:, :, ml].sum(-1)
+                    pooled["ref2"].append((label, ref2))
                     peak2 = float(np.max(np.abs(ref2)))
                     rms2 = _rms(est - ref2)
                     row["also"] = {
@@ -1335,8 +1340,36 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
                     }
             rows.append(row)
         out["ml_force"] = rows
+        if rows:
+            out["ml_force_all"] = _pooled_ml(rows, pooled)
     if truth is not None:
         out["truth_errors"] = _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg)
+    return out
+
+
+def _pooled_ml(rows, pooled) -> dict:
+    """The ML-force error over the frames of all trials together (one RMS, one peak)."""
+    est, ref = np.concatenate(pooled["est"]), np.concatenate(pooled["ref"])
+    rms, peak = _rms(est - ref), float(np.max(np.abs(ref)))
+    out = {
+        "reference": rows[0]["reference"],
+        "frames": int(est.size),
+        "rms_N": rms,
+        "peak_N": peak,
+        "rms_pct_of_peak": 100 * rms / max(peak, 1e-9),
+    }
+    if pooled["inside"]:
+        inside = np.concatenate(pooled["inside"])
+        out["within_2se"] = float(np.mean(inside)) if inside.size else None
+    if len(pooled["ref2"]) == len(pooled["est"]):
+        ref2 = np.concatenate([r for _, r in pooled["ref2"]])
+        rms2, peak2 = _rms(est - ref2), float(np.max(np.abs(ref2)))
+        out["also"] = {
+            "reference": pooled["ref2"][0][0],
+            "rms_N": rms2,
+            "peak_N": peak2,
+            "rms_pct_of_peak": 100 * rms2 / max(peak2, 1e-9),
+        }
     return out
 
 
@@ -1696,6 +1729,17 @@ def results_table(summary: dict) -> str:
                 f"; against the {row['also']['reference']}: {row['also']['rms_N']:.2f} N = "
                 f"{row['also']['rms_pct_of_peak']:.1f} % of its peak {row['also']['peak_N']:.1f} N"
                 if "also" in row
+                else ""
+            )
+        )
+    a = summary.get("ml_force_all")
+    if a:
+        lines.append(
+            f"ML force, all {a['frames']} frames: RMS {a['rms_N']:.2f} N = "
+            f"{a['rms_pct_of_peak']:.1f} % of the peak {a['peak_N']:.1f} N"
+            + (
+                f"; against the {a['also']['reference']}: {a['also']['rms_N']:.2f} N"
+                if "also" in a
                 else ""
             )
         )

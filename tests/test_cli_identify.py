@@ -117,6 +117,12 @@ def test_ml_force_csv_holds_the_estimate_that_the_summary_scores(run):
     se = np.array([float(r["estimate_total_se_N"]) for r in rows])
     np.testing.assert_allclose(np.sqrt(np.mean(se**2)), ml["se_rms_N"], rtol=1e-4)
     assert all(r["measured_force_total_N"] == "" for r in rows)  # synthetic: no measurement
+    # pooled over the trials' frames (one trial here: the trial's own figures)
+    pooled = s["ml_force_all"]
+    assert pooled["frames"] == len(rows)
+    for key in ("rms_N", "peak_N", "within_2se"):
+        np.testing.assert_allclose(pooled[key], ml[key], rtol=1e-12)
+    np.testing.assert_allclose(pooled["also"]["rms_N"], ml["also"]["rms_N"], rtol=1e-12)
 
 
 def test_existing_output_is_not_overwritten_without_the_flag(run, capsys):
