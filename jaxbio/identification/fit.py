@@ -272,8 +272,13 @@ def schur_solve(grad_g, grad_t, Hgg, Hgt, Htt, lam):
     S, Dg = _damped(Hgg, lam)
     n_t = Htt.shape[-1]
     if n_t:
-        AiHtg = jnp.linalg.solve(A, jnp.swapaxes(Hgt, 1, 2))  # (B, n_t, n_g)
-        Aig = jnp.linalg.solve(A, grad_t[..., None])[..., 0]  # (B, n_t)
+        # one factorisation for both right-hand sides. Two independent batched solves would
+        # also let XLA CPU run their LAPACK kernels concurrently, and each of those splits its
+        # batch over the same intra-op thread pool: on two cores both workers then wait for
+        # tasks that no worker is left to run (a hang, seen at 0.02 s knots)
+        n_g = Hgt.shape[1]
+        sol = jnp.linalg.solve(A, jnp.concatenate([jnp.swapaxes(Hgt, 1, 2), grad_t[..., None]], -1))
+        AiHtg, Aig = sol[..., :n_g], sol[..., n_g]  # (B, n_t, n_g), (B, n_t)
         S = S - jnp.einsum("bij,bjk->ik", Hgt, AiHtg)
         rhs = -grad_g + jnp.einsum("bij,bj->i", Hgt, Aig)
     else:
