@@ -215,6 +215,13 @@ SCHEMA = Table(
                 "knot_spacing": _opt(
                     float, 0.04, "spline knot spacing of the ML force [s]", positive=True
                 ),
+                "knot_refine": _opt(
+                    float,
+                    0.0,
+                    "halve the ML spline's knot spacing within this many seconds of a contact "
+                    "change (touchdown, take-off) [s]; 0: uniform knots",
+                    minimum=0.0,
+                ),
                 "integrator": _opt(
                     str, "numerov", "CoM integrator", choices=("numerov", "trapezoid")
                 ),
@@ -517,6 +524,7 @@ def _batch_kwargs(cfg, skel):
         transition_mask=cfg["identify"]["transition_mask"],
         contact_bodies=tuple(cfg["model"]["contact_bodies"]),
         knot_spacing=cfg["identify"]["knot_spacing"] if cfg["identify"]["estimate_ml"] else None,
+        knot_refine=cfg["identify"]["knot_refine"],
         estimate_ml=cfg["identify"]["estimate_ml"],
         ml_axis=cfg["identify"]["ml_axis"],
         ml_shape=cfg["identify"]["ml_shape"],

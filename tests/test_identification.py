@@ -736,3 +736,36 @@ def test_trial_boundaries_move_into_the_nearest_flight_phase():
     assert b[0] >= 25 and b[-1] <= 590
     # a span shorter than two minimal trials stays whole
     assert split_points(0, 12, 90, np.ones(12, bool), 15) == [0, 12]
+
+
+def test_refined_knots_follow_a_contact_transition():
+    from jaxbio.identification.losses import (
+        bspline_basis,
+        contact_events,
+        refined_bspline_basis,
+    )
+
+    t = np.arange(0.0, 1.2, 0.004)
+    uni = bspline_basis(t, 0.04)
+    # without events: the uniform basis
+    np.testing.assert_array_equal(refined_bspline_basis(t, 0.04), uni)
+    contact = np.zeros((t.size, 2))
+    contact[125:, 0] = 1.0  # touchdown between frames 124 and 125
+    ev = contact_events({"time": t, "contact": contact})
+    np.testing.assert_allclose(ev, [0.5 * (t[124] + t[125])])
+    ref = refined_bspline_basis(t, 0.04, ev, 0.1)
+    # intervals within 0.1 s of the event split in two: 5 or 6 more functions
+    assert 5 <= ref.shape[1] - uni.shape[1] <= 6
+    np.testing.assert_allclose(ref.sum(1), 1.0, atol=1e-12)  # partition of unity
+    # a fast transition at the event is represented better (for a jump narrower than the
+    # knots the squared error scales with the spacing: a factor ~1/sqrt(2) on the RMS), a slow
+    # one as well as before
+    fast = np.tanh((t - ev[0]) / 0.008)
+    slow = np.sin(2 * np.pi * 0.8 * t)
+
+    def err(B, y):
+        c, *_ = np.linalg.lstsq(B, y, rcond=None)
+        return np.sqrt(np.mean((B @ c - y) ** 2))
+
+    assert err(ref, fast) < 0.7 * err(uni, fast)
+    assert err(ref, slow) <= err(uni, slow) * (1 + 1e-9)

@@ -162,6 +162,45 @@ def bspline_basis(time, knot_spacing: float, nbasis: int | None = None, t0: floa
     return BSpline.design_matrix(tt, knots, 3).toarray()
 
 
+def refined_bspline_basis(time, knot_spacing: float, events=(), half_width: float = 0.0):
+    """Cubic B-spline design matrix on ``time`` with knots refined near ``events``, (T, n).
+
+    The breakpoints are those of :func:`bspline_basis` (``time[0] + k knot_spacing``), with
+    the midpoint inserted into every interval that comes within ``half_width`` of an event
+    time (contact changes: touchdown and take-off, where the ML/vertical force ratio changes
+    fast). Without events this is :func:`bspline_basis`.
+    """
+    from scipy.interpolate import BSpline
+
+    time = np.asarray(time, dtype=np.float64)
+    h = float(knot_spacing)
+    t0 = float(time[0])
+    nseg = int(np.ceil((time[-1] - t0) / h - 1e-9)) + 1
+    br = t0 + h * np.arange(nseg + 1)
+    ev = np.asarray(list(events), dtype=np.float64)
+    if ev.size and half_width > 0:
+        near = [
+            np.any((ev + half_width >= a) & (ev - half_width <= b))
+            for a, b in zip(br[:-1], br[1:], strict=True)
+        ]
+        mids = 0.5 * (br[:-1] + br[1:])[np.asarray(near, bool)]
+        br = np.sort(np.concatenate([br, mids]))
+    knots = np.concatenate([br[0] - h * np.arange(3, 0, -1), br, br[-1] + h * np.arange(1, 4)])
+    n = len(knots) - 4
+    tt = np.clip(time, knots[3], knots[n] - 1e-12)
+    return BSpline.design_matrix(tt, knots, 3).toarray()
+
+
+def contact_events(trial: dict) -> np.ndarray:
+    """Times where any contact flag of ``trial`` changes (touchdown, take-off) [s]."""
+    c = np.asarray(trial["contact"]) > 0
+    if c.ndim == 1:
+        c = c[:, None]
+    ch = np.flatnonzero(np.any(c[1:] != c[:-1], axis=1))
+    t = np.asarray(trial["time"], dtype=np.float64)
+    return 0.5 * (t[ch] + t[ch + 1])
+
+
 def make_batch(
     trials: Sequence[dict],
     skel: Skeleton,
@@ -174,6 +213,7 @@ def make_batch(
     cache_motion: bool = True,
     transition_mask: float = 0.0,
     ml_shape: str = "vertical",
+    knot_refine: float = 0.0,
 ) -> TrialBatch:
     """Pad and stack trials (host-side dicts of numpy arrays) into a :class:`TrialBatch`.
 
@@ -203,6 +243,8 @@ def make_batch(
             while the ratio (the inclination of the ground reaction in the frontal plane,
             set by where the CoM is over the CoP) varies slowly. ``"contact"``: the spline
             itself in newtons, switched on and off by the 0/1 contact flag.
+        knot_refine: halve the knot spacing within this many seconds of a contact change
+            (:func:`refined_bspline_basis`; 0: uniform knots).
 
     Returns:
         The batch (arrays in ``skel``'s dtype).
@@ -243,7 +285,17 @@ def make_batch(
                     f"trial {i}: `{k}` must have shape (T, {', '.join(map(str, shp))}) for "
                     f"{C} contact bodies, got {np.shape(t[k])}"
                 )
-    if knot_spacing is not None:
+    if knot_spacing is not None and knot_refine > 0:
+        bs = [
+            refined_bspline_basis(t["time"], knot_spacing, contact_events(t), knot_refine)
+            if C
+            else bspline_basis(np.asarray(t["time"]), knot_spacing)
+            for t in trials
+        ]
+        nb = max(b.shape[1] for b in bs)
+        for b in bs:  # padded with unsupported (zero) basis functions
+            basis.append(pad(np.concatenate([b, np.zeros((b.shape[0], nb - b.shape[1]))], 1)))
+    elif knot_spacing is not None:
         nb = max(bspline_basis(np.asarray(t["time"]), knot_spacing).shape[1] for t in trials)
         for t in trials:
             basis.append(pad(bspline_basis(np.asarray(t["time"]), knot_spacing, nb)))
