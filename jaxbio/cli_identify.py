@@ -1308,15 +1308,7 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
             ref = np.asarray(tr[ref_key])[:, :, ml].sum(-1)
             pooled["est"].append(est)
             pooled["ref"].append(ref)
-            peak = float(np.max(np.abs(ref)))
-            rms = _rms(est - ref)
-            row = {
-                "trial": tr["name"],
-                "reference": ref_key,
-                "rms_N": rms,
-                "peak_N": peak,
-                "rms_pct_of_peak": 100 * rms / max(peak, 1e-9),
-            }
+            row = {"trial": tr["name"], **_error_stats(est, ref, ref_key)}
             tse = None if dyn.uncertainty is None else dyn.uncertainty.ml_total_se
             if tse is not None:
                 s_k = np.asarray(tse[k, :n])
@@ -1338,14 +1330,7 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
                 if key in tr:
                     ref2 = np.asarray(tr[key])[:, :, ml].sum(-1)
                     pooled["ref2"].append((label, ref2))
-                    peak2 = float(np.max(np.abs(ref2)))
-                    rms2 = _rms(est - ref2)
-                    row["also"] = {
-                        "reference": label,
-                        "rms_N": rms2,
-                        "peak_N": peak2,
-                        "rms_pct_of_peak": 100 * rms2 / max(peak2, 1e-9),
-                    }
+                    row["also"] = _error_stats(est, ref2, label)
             rows.append(row)
         out["ml_force"] = rows
         if rows:
@@ -1355,29 +1340,28 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
     return out
 
 
-def _pooled_ml(rows, pooled) -> dict:
-    """The ML-force error over the frames of all trials together (one RMS, one peak)."""
-    est, ref = np.concatenate(pooled["est"]), np.concatenate(pooled["ref"])
+def _error_stats(est, ref, reference: str) -> dict:
+    """RMS of ``est - ref`` [N], the peak of ``|ref|`` and their ratio [%]."""
     rms, peak = _rms(est - ref), float(np.max(np.abs(ref)))
-    out = {
-        "reference": rows[0]["reference"],
-        "frames": int(est.size),
+    return {
+        "reference": reference,
         "rms_N": rms,
         "peak_N": peak,
         "rms_pct_of_peak": 100 * rms / max(peak, 1e-9),
     }
+
+
+def _pooled_ml(rows, pooled) -> dict:
+    """The ML-force error over the frames of all trials together (one RMS, one peak)."""
+    est = np.concatenate(pooled["est"])
+    out = {"frames": int(est.size)}
+    out.update(_error_stats(est, np.concatenate(pooled["ref"]), rows[0]["reference"]))
     if pooled["inside"]:
         inside = np.concatenate(pooled["inside"])
         out["within_2se"] = float(np.mean(inside)) if inside.size else None
     if len(pooled["ref2"]) == len(pooled["est"]):
         ref2 = np.concatenate([r for _, r in pooled["ref2"]])
-        rms2, peak2 = _rms(est - ref2), float(np.max(np.abs(ref2)))
-        out["also"] = {
-            "reference": pooled["ref2"][0][0],
-            "rms_N": rms2,
-            "peak_N": peak2,
-            "rms_pct_of_peak": 100 * rms2 / max(peak2, 1e-9),
-        }
+        out["also"] = _error_stats(est, ref2, pooled["ref2"][0][0])
     return out
 
 

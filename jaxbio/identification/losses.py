@@ -146,20 +146,45 @@ class TrialBatch(eqx.Module):
         return int(self.basis.shape[-1])
 
 
-def bspline_basis(time, knot_spacing: float, nbasis: int | None = None, t0: float | None = None):
-    """Uniform cubic B-spline design matrix on ``time`` (host-side numpy), (T, nbasis).
+def _cubic_design(time, breaks, h: float, nbasis: int | None = None):
+    """Cubic B-spline design matrix on ``time`` for ``breaks``, (T, nbasis).
 
-    Knots are ``t0 + k knot_spacing``; ``nbasis`` defaults to what covers ``time``.
+    Three knots at spacing ``h`` extend the breakpoints on either side; ``nbasis`` larger
+    than the ``len(breaks) + 2`` they give adds columns of basis functions that are zero on
+    ``time``.
     """
     from scipy.interpolate import BSpline
 
     time = np.asarray(time, dtype=np.float64)
-    t0 = float(time[0]) if t0 is None else float(t0)
-    nseg = int(np.ceil((time[-1] - t0) / knot_spacing - 1e-9)) + 1
-    n = nseg + 3 if nbasis is None else int(nbasis)
-    knots = t0 + knot_spacing * (np.arange(n + 4) - 3)
+    knots = np.concatenate(
+        [breaks[0] - h * np.arange(3, 0, -1), breaks, breaks[-1] + h * np.arange(1, 4)]
+    )
+    n = len(knots) - 4
     tt = np.clip(time, knots[3], knots[n] - 1e-12)
-    return BSpline.design_matrix(tt, knots, 3).toarray()
+    B = BSpline.design_matrix(tt, knots, 3).toarray()
+    if nbasis is not None and nbasis > n:
+        B = np.concatenate([B, np.zeros((B.shape[0], nbasis - n))], 1)
+    return B
+
+
+def _uniform_breaks(time, h: float, t0: float | None = None):
+    time = np.asarray(time, dtype=np.float64)
+    t0 = float(time[0]) if t0 is None else float(t0)
+    nseg = int(np.ceil((time[-1] - t0) / h - 1e-9)) + 1
+    return t0 + h * np.arange(nseg + 1)
+
+
+def bspline_basis(time, knot_spacing: float, nbasis: int | None = None, t0: float | None = None):
+    """Uniform cubic B-spline design matrix on ``time`` (host-side numpy), (T, nbasis).
+
+    Knots are ``t0 + k knot_spacing``; ``nbasis`` defaults to what covers ``time`` (more
+    columns are basis functions beyond ``time``, zero there).
+    """
+    h = float(knot_spacing)
+    br = _uniform_breaks(time, h, t0)
+    if nbasis is not None and nbasis < len(br) + 2:
+        br = br[: max(int(nbasis) - 2, 2)]
+    return _cubic_design(time, br, h, nbasis)
 
 
 def refined_bspline_basis(time, knot_spacing: float, events=(), half_width: float = 0.0):
@@ -170,13 +195,8 @@ def refined_bspline_basis(time, knot_spacing: float, events=(), half_width: floa
     time (contact changes: touchdown and take-off, where the ML/vertical force ratio changes
     fast). Without events this is :func:`bspline_basis`.
     """
-    from scipy.interpolate import BSpline
-
-    time = np.asarray(time, dtype=np.float64)
     h = float(knot_spacing)
-    t0 = float(time[0])
-    nseg = int(np.ceil((time[-1] - t0) / h - 1e-9)) + 1
-    br = t0 + h * np.arange(nseg + 1)
+    br = _uniform_breaks(time, h)
     ev = np.asarray(list(events), dtype=np.float64)
     if ev.size and half_width > 0:
         near = [
@@ -185,10 +205,7 @@ def refined_bspline_basis(time, knot_spacing: float, events=(), half_width: floa
         ]
         mids = 0.5 * (br[:-1] + br[1:])[np.asarray(near, bool)]
         br = np.sort(np.concatenate([br, mids]))
-    knots = np.concatenate([br[0] - h * np.arange(3, 0, -1), br, br[-1] + h * np.arange(1, 4)])
-    n = len(knots) - 4
-    tt = np.clip(time, knots[3], knots[n] - 1e-12)
-    return BSpline.design_matrix(tt, knots, 3).toarray()
+    return _cubic_design(time, br, h)
 
 
 def contact_events(trial: dict) -> np.ndarray:
@@ -285,20 +302,19 @@ def make_batch(
                     f"trial {i}: `{k}` must have shape (T, {', '.join(map(str, shp))}) for "
                     f"{C} contact bodies, got {np.shape(t[k])}"
                 )
-    if knot_spacing is not None and knot_refine > 0:
+    if knot_spacing is not None:
         bs = [
-            refined_bspline_basis(t["time"], knot_spacing, contact_events(t), knot_refine)
-            if C
-            else bspline_basis(np.asarray(t["time"]), knot_spacing)
+            refined_bspline_basis(
+                t["time"],
+                knot_spacing,
+                contact_events(t) if C and knot_refine > 0 else (),
+                knot_refine,
+            )
             for t in trials
         ]
         nb = max(b.shape[1] for b in bs)
         for b in bs:  # padded with unsupported (zero) basis functions
             basis.append(pad(np.concatenate([b, np.zeros((b.shape[0], nb - b.shape[1]))], 1)))
-    elif knot_spacing is not None:
-        nb = max(bspline_basis(np.asarray(t["time"]), knot_spacing).shape[1] for t in trials)
-        for t in trials:
-            basis.append(pad(bspline_basis(np.asarray(t["time"]), knot_spacing, nb)))
     else:
         basis = [np.zeros((T, 0), dtype) for _ in trials]
     q = np.stack([pad(t["q"]) for t in trials])
