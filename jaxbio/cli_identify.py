@@ -26,6 +26,7 @@ The output folder is written atomically and a non-empty one is refused unless ``
 Exit status 0 on success, 1 when the run fails, 2 for a usage error.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -860,8 +861,6 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
     segment parameters cannot absorb systematic high-frequency errors here, while the force
     estimate gains the high-frequency information the weighting keeps).
     """
-    import dataclasses
-
     import equinox as eqx
 
     from .identification import losses as L
@@ -1068,25 +1067,34 @@ def opensim_trials(cfg, base, info, base_dir: Path, say):
     # as for synthetic data, and the same low-pass is applied to the forces
     q, _, _, times = oid.preprocess((base, info), inputs, cutoff_hz=None, time_range=rng)
     loads = oid.external_loads((base, info), inputs, times, q)
+    fc = cfg["preprocess"]["cutoff"]
+    # loads recorded faster than the frames: low-pass them at their own rate before they are
+    # sampled at the frames (the cutoff, or 0.8 of the frames' Nyquist frequency without one),
+    # so that impacts and plate noise do not alias into the CoM integral
+    filtered = _antialiased_inputs(inputs, times, fc, say)
+    loads_f = loads if filtered is None else oid.external_loads((base, info), filtered, times, q)
     cb = [base.body_index(b) for b in cfg["model"]["contact_bodies"]]
     C = len(cb)
     T = len(times)
     force = np.zeros((T, C, 3))
     cop = np.zeros((T, C, 3))
     moment = np.zeros((T, C, 3))
+    force_f = np.zeros((T, C, 3))
+    moment_f = np.zeros((T, C, 3))
     lb = list(loads.body)
     for c, b in enumerate(cb):
         ks = [k for k, bb in enumerate(lb) if bb == b]
         if not ks:
             raise ValueError(f"no external load acts on contact body '{base.body_names[b]}'")
-        F = np.asarray(loads.force)[:, ks].sum(1)
         # one resultant per contact: moments of all its loads about their points, then a CoP on
-        # the floor plane through the first load's points
-        P = np.asarray(loads.point)[:, ks]
-        Mo = (np.cross(P, np.asarray(loads.force)[:, ks]) + np.asarray(loads.moment)[:, ks]).sum(1)
-        p0 = P[:, 0]
-        force[:, c], cop[:, c] = F, p0
-        moment[:, c] = Mo - np.cross(p0, F)
+        # the floor plane through the first load's points (the sampled, unfiltered points)
+        p0 = np.asarray(loads.point)[:, ks][:, 0]
+        cop[:, c] = p0
+        for ld, fo, mo in ((loads, force, moment), (loads_f, force_f, moment_f)):
+            Fk = np.asarray(ld.force)[:, ks]
+            Mo = (np.cross(np.asarray(ld.point)[:, ks], Fk) + np.asarray(ld.moment)[:, ks]).sum(1)
+            fo[:, c] = Fk.sum(1)
+            mo[:, c] = Mo - np.cross(p0, fo[:, c])
     contact = (force[..., 2] > 20.0).astype(float)
     from .identification import preprocess as pre
 
@@ -1097,9 +1105,11 @@ def opensim_trials(cfg, base, info, base_dir: Path, say):
     times = times[0] + dt_mean * np.arange(T)
     rate = 1.0 / dt_mean
     raw_force = force.copy()
-    fc = cfg["preprocess"]["cutoff"]
     if fc > 0:
         q = pre.filter_q(base, q, rate, fc)
+    if filtered is not None:
+        force, moment = force_f, moment_f
+    elif fc > 0:
         force, moment = _filter_loads(force, cop, moment, rate, fc)
     qd, qdd = pre.differentiate(base, q, rate)
     # spans where a foot stands off the plates: the CoM cannot be integrated from such loads
@@ -1162,6 +1172,47 @@ def opensim_trials(cfg, base, info, base_dir: Path, say):
     used = sum(len(t["time"]) for t in trials)
     say(f"opensim: {len(trials)} trial(s), {used} of {T} frames from {mot.name} and {xml.name}")
     return trials
+
+
+def _antialiased_inputs(inputs, times, cutoff: float, say):
+    """``inputs`` with its external loads low-passed at their own sample rate, or None.
+
+    Only when the loads are sampled more than 1.5 times faster than the frames ``times``:
+    then the force and its moment about the origin of each series are low-passed at
+    ``cutoff`` (or, with none, at 0.8 of the frames' Nyquist frequency) and the torque is
+    recomputed about the unfiltered point, so that the filtered wrench is represented exactly
+    wherever the point is sampled. A series whose force or point is expressed in a body (its
+    pose is known only at the frames) is left as it is, with a message.
+    """
+    from .identification import preprocess as pre
+
+    lt = inputs.load_time
+    if lt is None or len(lt) < 16 or len(times) < 2 or not inputs.load_series:
+        return None
+    dt_load = (lt[-1] - lt[0]) / (len(lt) - 1)
+    dt_frame = (times[-1] - times[0]) / (len(times) - 1)
+    if not dt_load > 0 or dt_frame < 1.5 * dt_load:
+        return None
+    if np.max(np.abs(np.diff(lt) - dt_load)) > 0.1 * dt_load:
+        say("opensim: external-load rows are not uniformly spaced: sampled without a low-pass")
+        return None
+    rate = 1.0 / dt_load
+    fc = cutoff if cutoff > 0 else 0.8 * 0.5 / dt_frame
+    series = []
+    for s in inputs.load_series:
+        if s.force_expressed_in != s.point_expressed_in or s.force_expressed_in != "ground":
+            say(f"opensim: load '{s.name}' is expressed in a body: sampled without a low-pass")
+            series.append(s)
+            continue
+        mo = np.cross(s.point, s.force) + s.torque
+        f = pre.lowpass(s.force, rate, fc)
+        mo = pre.lowpass(mo, rate, fc)
+        series.append(s._replace(force=f, torque=mo - np.cross(s.point, f)))
+    say(
+        f"opensim: external loads at {rate:.0f} Hz low-passed at {fc:.1f} Hz before they are "
+        f"sampled at the {1.0 / dt_frame:.0f} Hz frames"
+    )
+    return dataclasses.replace(inputs, load_series=tuple(series))
 
 
 def unmeasured_support(skel, q, rate, force, *, deficit=0.5, min_duration=0.1):

@@ -738,6 +738,50 @@ def test_trial_boundaries_move_into_the_nearest_flight_phase():
     assert split_points(0, 12, 90, np.ones(12, bool), 15) == [0, 12]
 
 
+def test_fast_loads_are_low_passed_before_they_are_sampled_at_the_frames():
+    from pathlib import Path
+
+    from jaxbio.cli_identify import _antialiased_inputs
+    from jaxbio.io.opensim_setup import ExternalLoadSeries
+    from jaxbio.opensim_id import IDInputs
+
+    # 1 kHz plate data: a 2 Hz force plus a 180 Hz component, which sampling at 100 Hz frames
+    # folds to 20 Hz; the point moves, the torque is a free moment
+    lt = np.arange(3000) / 1000.0
+    slow = np.stack([30 * np.sin(2 * np.pi * 2 * lt), 10 + 0 * lt, 700 + 50 * lt], 1)
+    fast = np.stack([0 * lt, 0 * lt, 80 * np.sin(2 * np.pi * 180 * lt)], 1)
+    point = np.stack([0.1 * lt, 0 * lt, 0.05 + 0 * lt], 1)
+    torque = np.stack([0 * lt, 2 * np.cos(2 * np.pi * lt), 0 * lt], 1)
+    s = ExternalLoadSeries("plate", "foot", slow + fast, point, torque, "ground", "ground")
+    q = np.zeros((300, 1))
+    frames = np.arange(300) / 100.0
+    inp = IDInputs(Path("trial.mot"), frames, q, (True,), None, lt, (s,))
+    msgs = []
+    out = _antialiased_inputs(inp, frames, 6.0, msgs.append)
+    f = out.load_series[0]
+    # the 180 Hz part is gone; the 2 Hz force passes (6 Hz cutoff), away from the ends
+    inner = slice(300, 2700)
+    np.testing.assert_allclose(f.force[inner], slow[inner], atol=0.5)
+    assert np.abs(s.force[inner][::10, 2] - slow[inner][::10, 2]).max() > 40  # would alias
+    # the wrench about the origin is the low-passed one, at the unfiltered points
+    mo = np.cross(f.point, f.force) + f.torque
+    mo_raw = np.cross(point, slow) + torque
+    np.testing.assert_allclose(mo[inner], mo_raw[inner], atol=0.1)
+    np.testing.assert_array_equal(f.point, point)
+    assert any("low-passed at 6.0 Hz" in m for m in msgs)
+    # without a cutoff: 0.8 of the frames' Nyquist frequency (40 Hz)
+    out = _antialiased_inputs(inp, frames, 0.0, msgs.append)
+    assert np.abs(out.load_series[0].force[inner, 2] - slow[inner, 2]).max() < 1.0
+    assert "low-passed at 40.0 Hz" in msgs[-1]
+    # loads at the frames' rate, or expressed in a body: unchanged
+    assert _antialiased_inputs(inp, lt, 6.0, msgs.append) is None
+    sb = s._replace(point_expressed_in="foot", force_expressed_in="foot")
+    out = _antialiased_inputs(
+        IDInputs(Path("t.mot"), frames, q, (True,), None, lt, (sb,)), frames, 6.0, msgs.append
+    )
+    assert out.load_series[0] is sb and "expressed in a body" in msgs[-2]
+
+
 def test_refined_knots_follow_a_contact_transition():
     from jaxbio.identification.losses import (
         bspline_basis,
