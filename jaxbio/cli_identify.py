@@ -119,6 +119,13 @@ SCHEMA = Table(
                 "joint_range": _opt(
                     list, [0.01, 0.03], "joint-centre offset range [m]", item=float, length=2
                 ),
+                "axis_deg": _opt(
+                    float,
+                    0.0,
+                    "tilt the axis of every single-hinge joint (knees, elbows...) by up to this "
+                    "many degrees (0: table axes)",
+                    minimum=0.0,
+                ),
                 "noise": _opt(bool, True, "add measurement noise"),
                 "marker_sd": _opt(float, 1e-3, "marker noise SD [m]", minimum=0.0),
                 "force_rel": _opt(float, 0.01, "force noise SD relative to the force", minimum=0.0),
@@ -173,6 +180,16 @@ SCHEMA = Table(
                 "steps": _opt(int, 20, "optimiser steps", minimum=1),
                 "joint_sd": _opt(
                     float, 0.02, "prior SD of joint-centre offsets [m]", positive=True
+                ),
+                "joint_axes": _opt(
+                    list,
+                    [],
+                    "also free the hinge axes of these bodies, each jointed by one hinge "
+                    "(e.g. ['r_shank', 'l_shank']); ['*']: every such body",
+                    item=str,
+                ),
+                "axis_sd": _opt(
+                    float, 0.1, "prior SD of the hinge-axis tilts [rad]", positive=True
                 ),
                 "marker_sigma": _opt(float, 1e-3, "nominal marker noise [m]", positive=True),
                 "prior_weight": _opt(float, 1.0, "weight of the prior", minimum=0.0),
@@ -411,8 +428,8 @@ def to_toml(tables: dict) -> str:
 def write_mjcf(source: Path, skel, dest: Path) -> None:
     """Copy MJCF ``source`` with the inertial values and positions of ``skel``.
 
-    Every body's inertial (mass, CoM, full inertia), body position and site (marker) positions
-    are replaced by those of ``skel`` (bodies/sites matched by name).
+    Every body's inertial (mass, CoM, full inertia), body position, hinge axes and site (marker)
+    positions are replaced by those of ``skel`` (bodies/joints/sites matched by name).
 
     Bodies of ``skel`` must have no rotated inertial frames in the source (the written
     ``fullinertia`` is in the body frame); markers missing from the source are added as sites.
@@ -438,6 +455,11 @@ def write_mjcf(source: Path, skel, dest: Path) -> None:
         inert.set("pos", fmt(skel.com[i]))
         inert.set("mass", f"{float(skel.mass[i]):.10g}")
         inert.set("fullinertia", fmt([J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]]))
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    for jt in skel.joints:
+        el = joints.get(jt.name)
+        if el is not None and jt.kind == "hinge":
+            el.set("axis", fmt(jt.axis))
     for k, name in enumerate(skel.marker_names):
         el = sites.get(name)
         if el is None:
@@ -545,6 +567,8 @@ def synthetic_data(cfg, base, say):
         com_rel=sc["com_rel"],
         com_abs=sc["com_abs"],
         joint_range=tuple(sc["joint_range"]),
+        axis_deg=sc["axis_deg"],
+        axis_rng=np.random.default_rng((sc["seed"], 1)),
     )
     designs = [
         syn.design(k, base, rng, amp=sc["excitation"], fmax=sc["excitation_hz"])
@@ -628,6 +652,8 @@ def calibrate_joint_centres(cfg, base, trials, say, progress=True):
         ntrial=batch.ntrial,
         trial_state=False,
         joint_sd=kc["joint_sd"],
+        joint_axes=True if kc["joint_axes"] == ["*"] else kc["joint_axes"],
+        axis_sd=kc["axis_sd"],
     )
     terms = [L.MarkerError(1.0, kc["marker_sigma"], iterations=kc["ik_iterations"])]
     if kc["prior_weight"] > 0:
@@ -1035,6 +1061,12 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
                 jnp.asarray(np.asarray(base.com) + shift, base.dtype),
             ),
         )
+        if truth.axis:
+            skel = eqx.tree_at(
+                lambda s: tuple(s.joints[j].axis for j in truth.axis),
+                skel,
+                tuple(truth.skeleton.joints[j].axis for j in truth.axis),
+            )
         say("kinematics: the generator's coordinates with the true joint centres (check mode)")
     if cfg["synthetic"]["enabled"]:
         trials = prepare_kinematics(cfg, skel, trials, say, q_init)
@@ -1522,6 +1554,8 @@ def _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg=None):
                 }
             )
         out["joint_centres"] = jc
+    if truth.axis:
+        out["joint_axes"] = _axis_errors(base, truth, kin_sol)
     heavy = [r for r in mass if r["true"] > 2.0]
     out["targets"] = {
         "mass_within_3pct_over_2kg": sum(abs(r["error_pct"]) <= 3 for r in heavy),
@@ -1538,7 +1572,39 @@ def _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg=None):
         out["targets"]["joint_max_excited_error_mm"] = float(
             max((r["max_excited_error_mm"] or 0.0) for r in out["joint_centres"])
         )
+    if out.get("joint_axes"):
+        free = [r for r in out["joint_axes"] if r["free"]]
+        if free:
+            out["targets"]["axis_max_error_deg"] = max(r["error_deg"] for r in free)
     return out
+
+
+def _axis_errors(base, truth, kin_sol) -> list[dict]:
+    """Angle of each tilted hinge's identified axis from the true one (and the table's)."""
+    u = kin_sol.uncertainty if kin_sol is not None else None
+    se = dict(zip(u.names, u.se, strict=True)) if u else {}
+    est = kin_sol.skeleton if kin_sol is not None else base
+    rows = []
+
+    def angle(a, b):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        c = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+        return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+    for j, a_true in truth.axis.items():
+        name = base.joints[j].name
+        su, sv = se.get(f"axis[{name}].u"), se.get(f"axis[{name}].v")
+        rows.append(
+            {
+                "joint": name,
+                "free": su is not None,
+                "error_deg": angle(est.joints[j].axis, a_true),
+                "table_error_deg": angle(base.joints[j].axis, a_true),
+                # the tilt's SE: the tangents' SEs combined, as an angle
+                "se_deg": float(np.degrees(np.hypot(su, sv))) if su is not None else None,
+            }
+        )
+    return rows
 
 
 def kin_sol_pm_bodies(kin_sol, base):
@@ -1570,6 +1636,15 @@ def _write_outputs(cfg, out, model_path, dyn, pm, summary, trials, batch, before
             "inertia": [J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]],
             "body_pos": np.asarray(skel.body_pos[i]).tolist(),
         }
+    if kin_sol is not None and kin_sol.uncertainty is not None:
+        # identified hinge axes (body frame) with the SE of their tilt
+        ks = dict(zip(kin_sol.uncertainty.names, kin_sol.uncertainty.se, strict=True))
+        for j, jt in enumerate(skel.joints):
+            if f"axis[{jt.name}].u" in ks:
+                row = params[skel.body_names[skel.joint_body[j]]]
+                row[f"axis_{jt.name}"] = np.asarray(jt.axis).tolist()
+                tilt = np.hypot(ks[f"axis[{jt.name}].u"], ks[f"axis[{jt.name}].v"])
+                row[f"axis_{jt.name}_se_deg"] = float(np.degrees(tilt))
     _atomic_write(
         out / "parameters.toml",
         "# identified segment parameters (SI units, body frames)\n" + to_toml(params),
@@ -1798,6 +1873,12 @@ def results_table(summary: dict) -> str:
             lines.append(
                 "max joint-centre error (excited components): "
                 f"{t['joint_max_excited_error_mm']:.2f} mm"
+            )
+        for r in te.get("joint_axes", []):
+            se = f", SE {r['se_deg']:.2f} deg" if r["se_deg"] is not None else " (not freed)"
+            lines.append(
+                f"hinge axis {r['joint']}: {r['error_deg']:.2f} deg from the truth{se} "
+                f"(table axis: {r['table_error_deg']:.2f} deg)"
             )
     if summary.get("flags"):
         lines.append(f"{len(summary['flags'])} flag(s):")

@@ -238,3 +238,27 @@ def test_recorded_running_is_split_into_trials_at_flight_phases(shared_data):
         a0 = float(a["name"].split("[")[1][:-2])
         assert abs(a0 + len(a["time"]) / rate - b) < 0.01
     assert any("split at flight phases" in m for m in msgs)
+
+
+def test_identified_mjcf_carries_tilted_hinge_axes(tmp_path):
+    import jax
+
+    from jaxbio.cli_identify import write_mjcf
+    from jaxbio.identification import params as PM
+
+    jax.config.update("jax_enable_x64", True)
+    from test_identification import MINI
+
+    src = tmp_path / "mini.xml"
+    src.write_text(MINI)
+    skel = jaxbio.load_mjcf(str(src))
+    pm = PM.param_map(skel, masses=False, com=False, joint_axes=["r_shank", "l_foot"])
+    th = pm.init(skel)
+    th["body"]["axis"] = th["body"]["axis"] + np.array([[5.0, -3.0], [0.0, 7.0]])
+    new = pm.to_skeleton(th, skel)
+    write_mjcf(src, new, tmp_path / "model.xml")
+    back = jaxbio.load_mjcf(str(tmp_path / "model.xml"))
+    for j in pm.axis_joints:
+        np.testing.assert_allclose(back.joints[j].axis, new.joints[j].axis, atol=1e-9)
+        assert not np.allclose(back.joints[j].axis, skel.joints[j].axis, atol=1e-3)
+    assert src.read_text() == MINI

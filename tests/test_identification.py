@@ -226,6 +226,63 @@ def test_cholesky_inertia_is_physical(mini):
     pm.to_skeleton(th, mini).validate()  # positive-definite, triangle inequality
 
 
+def test_hinge_axis_parameters_tilt_the_axis(mini):
+    pm = PM.param_map(mini, masses=False, com=False, joint_axes=True)
+    names = [mini.joints[j].name for j in pm.axis_joints]
+    # the hinges that are their body's only joint; the two-hinge hips and trunk are not freed
+    assert names == ["r_knee_flex", "r_ankle_flex", "l_knee_flex", "l_ankle_flex"]
+    th = pm.init(mini)
+    sk = pm.to_skeleton(th, mini)
+    for j in pm.axis_joints:
+        np.testing.assert_allclose(sk.joints[j].axis, mini.joints[j].axis, atol=1e-15)
+    rng = np.random.default_rng(11)
+    t = rng.uniform(-8, 8, th["body"]["axis"].shape)  # centiradians
+    th["body"]["axis"] = jnp.asarray(t)
+    sk = pm.to_skeleton(th, mini)
+    for k, j in enumerate(pm.axis_joints):
+        a, a0 = np.asarray(sk.joints[j].axis), np.asarray(mini.joints[j].axis)
+        assert abs(np.linalg.norm(a) - 1) < 1e-14
+        ang = np.arccos(np.clip(a @ a0, -1, 1))
+        np.testing.assert_allclose(ang, np.arctan(np.linalg.norm(t[k] * 0.01)), rtol=1e-9)
+    np.testing.assert_allclose(pm.prior_residuals(th, mini), (t * 0.01 / 0.1).ravel(), rtol=1e-12)
+    assert pm.physical_names()["axis"][:2] == ["axis[r_knee_flex].u", "axis[r_knee_flex].v"]
+    with pytest.raises(ValueError, match="'r_thigh' is not jointed by a single hinge"):
+        PM.param_map(mini, joint_axes=["r_thigh"])
+
+
+def test_hinge_axes_are_recovered_from_markers(mini):
+    # truth: the right knee axis tilted by 6 deg, the left ankle's by 4 deg; noise-free
+    # markers of a trial with large knee and ankle motion; the fit starts from the table axes
+    pm = PM.param_map(
+        mini, masses=False, com=False, joint_axes=["r_shank", "l_foot"], ntrial=1, trial_state=False
+    )
+    th_true = pm.init(mini)
+    tilt = np.array([[np.tan(np.radians(6.0)), 0.0], [0.3, -0.6]])
+    tilt[1] *= np.tan(np.radians(4.0)) / np.linalg.norm(tilt[1])
+    th_true["body"]["axis"] = jnp.asarray(tilt / 0.01)
+    truth = pm.to_skeleton(th_true, mini)
+    rng = np.random.default_rng(12)
+    t, q, _, _ = _random_state(mini, rng, 60)
+    q = q.copy()
+    q[:, mini.q_slices[mini.joint_index("r_knee_flex")][0]] = -0.8 + 0.7 * np.sin(2 * np.pi * t)
+    q[:, mini.q_slices[mini.joint_index("l_ankle_flex")][0]] = 0.4 * np.sin(2 * np.pi * 1.3 * t)
+    markers = np.asarray(_markers(truth, jnp.asarray(q)))
+    batch = L.make_batch(
+        [{"time": t, "q": q, "markers": markers}],
+        mini,
+        contact_bodies=(),
+        use_markers=True,
+        cache_motion=False,
+    )
+    loss = L.Loss((L.MarkerError(1.0, 1e-3, iterations=4), L.Prior(1e-8)))
+    sol = fit(pm, loss, batch, skeleton=mini, max_steps=30, tol=1e-14, throw=False)
+    assert sol.status == "converged", sol.message
+    est = pm.to_skeleton(sol.theta, mini)
+    for j in pm.axis_joints:
+        a, a_true = np.asarray(est.joints[j].axis), np.asarray(truth.joints[j].axis)
+        assert np.degrees(np.arccos(min(1.0, a @ a_true))) < 1e-3
+
+
 # ---- gradients of every loss term vs finite differences -----------------------------------
 @pytest.fixture(scope="module")
 def grad_problem(mini):
@@ -242,7 +299,12 @@ def grad_problem(mini):
         use_markers=True,
     )
     pm = PM.param_map(
-        mini, joint_centres=["r_shank", "l_thigh"], ntrial=2, ncontact=2, nbasis=batch.nbasis
+        mini,
+        joint_centres=["r_shank", "l_thigh"],
+        joint_axes=["r_shank"],
+        ntrial=2,
+        ncontact=2,
+        nbasis=batch.nbasis,
     )
     th = pm.init(mini, jnp.zeros((2, 3)), jnp.zeros((2, 3)))
     vec, unravel = ravel_pytree(th)

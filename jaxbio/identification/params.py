@@ -33,6 +33,11 @@ How each parameter is kept physical:
   body's anatomy (they shift by ``-R0^T d`` in the body frame, ``R0`` the fixed body rotation).
   This is how a joint-centre error shows in practice (landmarks fixed, the joint point
   misplaced), and it leaves the skeleton unchanged at the reference pose.
+- joint axes: the axis ``a0`` of a hinge turns to ``a = (a0 + u e1 + v e2) / |...|``, with
+  ``e1, e2`` a fixed orthonormal pair normal to ``a0``; ``(u, v)`` (stored in centiradians)
+  are the tangents of the tilt, ``atan(|(u, v)|)`` the angle between ``a`` and ``a0``. Only
+  hinges that are their body's only joint are freed (a knee, an elbow): in a chain of hinges
+  that models a ball joint, turning the axes mostly reparametrises the coordinates.
 - marker offsets: metres (stored in cm) added to ``marker_pos``.
 
 Priors (Gaussian, from the base skeleton or tables given as ``prior``) come out of
@@ -51,6 +56,7 @@ from .. import spatial as sp
 from ..skeleton import Skeleton
 
 _CM = 0.01  # storage unit of lengths in theta [m]
+_CRAD = 0.01  # storage unit of axis tilts in theta [rad]
 INERTIA_MODES = ("fixed", "scale", "cholesky")
 COM_PARAMS = ("moment", "offset")
 
@@ -102,6 +108,7 @@ class ParamMap(eqx.Module):
         inertia: ``"fixed"``, ``"scale"`` or ``"cholesky"`` (see module docstring).
         inertia_bodies: bodies with a free inertia (``"cholesky"`` only).
         joint_bodies: bodies whose joint centre (to their parent) is free.
+        axis_joints: hinge joints (indices into ``skel.joints``) whose axis is free.
         marker_free: markers whose offset is free.
         ntrial, ncontact, nbasis: sizes of the per-trial parameters.
         trial_state: whether the initial CoM position/velocity of each trial are free.
@@ -112,6 +119,9 @@ class ParamMap(eqx.Module):
             to the trace/3 of the prior inertia.
         prior_joint_sd: prior SD of joint-centre offsets [m], (nbody, 3).
         prior_marker_sd: prior SD of marker offsets [m].
+        axis_basis: the normal pair ``(e1, e2)`` of each free axis, (naxis, 2, 3).
+        prior_axis_sd: prior SD of the axis tilts ``(u, v)`` [rad].
+        joint_names: names of the skeleton's joints.
     """
 
     mass_bodies: tuple[int, ...] = eqx.field(static=True)
@@ -137,6 +147,10 @@ class ParamMap(eqx.Module):
     prior_joint_sd: Float[Array, "nbody 3"]
     prior_marker_sd: Array
     com_param: str = eqx.field(static=True, default="moment")
+    axis_joints: tuple[int, ...] = eqx.field(static=True, default=())
+    joint_names: tuple[str, ...] = eqx.field(static=True, default=())
+    axis_basis: Array | None = None
+    prior_axis_sd: Array | None = None
 
     def __check_init__(self):
         if self.inertia not in INERTIA_MODES:
@@ -149,16 +163,16 @@ class ParamMap(eqx.Module):
     # ---- structure -----------------------------------------------------------------------
     @property
     def changes_kinematics(self) -> bool:
-        """Whether the map changes segment geometry (joint centres).
+        """Whether the map changes segment geometry (joint centres or axes).
 
         Body motion must then be recomputed from ``q`` rather than cached.
         """
-        return bool(self.joint_bodies)
+        return bool(self.joint_bodies or self.axis_joints)
 
     @property
     def changes_markers(self) -> bool:
         """Whether marker positions depend on the parameters."""
-        return bool(self.joint_bodies or self.marker_free)
+        return bool(self.joint_bodies or self.axis_joints or self.marker_free)
 
     def init(self, base_skel: Skeleton, com0=None, vcom0=None) -> dict:
         """Parameters that reproduce ``base_skel`` (plus the given per-trial initial states).
@@ -184,6 +198,8 @@ class ParamMap(eqx.Module):
             ).astype(dt)
         if self.joint_bodies:
             body["joint"] = jnp.zeros((len(self.joint_bodies), 3), dt)
+        if self.axis_joints:
+            body["axis"] = jnp.zeros((len(self.axis_joints), 2), dt)
         if self.marker_free:
             body["marker"] = jnp.zeros((len(self.marker_free), 3), dt)
         trial = {}
@@ -243,6 +259,14 @@ class ParamMap(eqx.Module):
             d = d.at[jnp.asarray(self.joint_bodies)].set(theta["body"]["joint"] * _CM)
         return d
 
+    def joint_axes(self, theta: dict, base_skel: Skeleton) -> Float[Array, "naxis 3"]:
+        """Unit axes of the free hinges (body frame), in ``axis_joints`` order."""
+        a0 = jnp.stack([base_skel.joints[j].axis for j in self.axis_joints])
+        a0 = a0 / jnp.linalg.norm(a0, axis=-1, keepdims=True)
+        t = theta["body"]["axis"] * _CRAD
+        a = a0 + jnp.einsum("nk,nki->ni", t, self.axis_basis)
+        return a / jnp.linalg.norm(a, axis=-1, keepdims=True)
+
     def inertias(self, theta: dict, base_skel: Skeleton, mass=None) -> Float[Array, "nbody 3 3"]:
         """Inertia tensors about the CoM in body frame [kg m^2]."""
         J = base_skel.inertia
@@ -291,11 +315,21 @@ class ParamMap(eqx.Module):
             marker_pos = marker_pos.at[jnp.asarray(self.marker_free)].add(
                 theta["body"]["marker"] * _CM
             )
-        return eqx.tree_at(
+        out = eqx.tree_at(
             lambda s: (s.mass, s.com, s.inertia, s.body_pos, s.marker_pos),
             base_skel,
             (m, com, J, body_pos, marker_pos),
         )
+        if self.axis_joints:
+            a = self.joint_axes(theta, base_skel)
+            out = eqx.tree_at(
+                lambda s: tuple(s.joints[j].axis for j in self.axis_joints),
+                out,
+                tuple(
+                    a[k].astype(out.joints[j].axis.dtype) for k, j in enumerate(self.axis_joints)
+                ),
+            )
+        return out
 
     def trial_params(self, theta: dict) -> TrialParams:
         """Per-trial parameters in physical units (leading axis = trial)."""
@@ -342,6 +376,8 @@ class ParamMap(eqx.Module):
             idx = jnp.asarray(self.joint_bodies)
             d = theta["body"]["joint"] * _CM
             out.append((d / self.prior_joint_sd[idx]).ravel())
+        if self.axis_joints:
+            out.append((theta["body"]["axis"] * _CRAD / self.prior_axis_sd).ravel())
         if self.marker_free:
             out.append((theta["body"]["marker"] * _CM / self.prior_marker_sd).ravel())
         if not out:
@@ -355,7 +391,8 @@ class ParamMap(eqx.Module):
         Returns:
             dict of 1-D arrays: ``mass`` (free bodies, kg), ``com`` (free bodies x free axes,
             m, reference frame), ``joint`` (free joints x 3, m, parent frame), ``inertia``
-            (free bodies x 6 upper-triangle entries, kg m^2), ``marker`` (m).
+            (free bodies x 6 upper-triangle entries, kg m^2), ``axis`` (free hinges x the
+            two tilt tangents ``(u, v)``, rad), ``marker`` (m).
         """
         out = {}
         if self.mass_bodies:
@@ -369,6 +406,8 @@ class ParamMap(eqx.Module):
             J = self.inertias(theta, base_skel)[jnp.asarray(self.inertia_bodies)]
             iu = np.triu_indices(3)
             out["inertia"] = J[:, iu[0], iu[1]].ravel()
+        if self.axis_joints:
+            out["axis"] = (theta["body"]["axis"] * _CRAD).ravel()
         if self.marker_free:
             out["marker"] = (theta["body"]["marker"] * _CM).ravel()
         return out
@@ -391,6 +430,9 @@ class ParamMap(eqx.Module):
                 for i in self.inertia_bodies
                 for r, c in zip(*iu, strict=True)
             ]
+        if self.axis_joints:
+            jn = self.joint_names
+            out["axis"] = [f"axis[{jn[j]}].{a}" for j in self.axis_joints for a in "uv"]
         if self.marker_free:
             out["marker"] = [f"marker[{mn[k]}].{a}" for k in self.marker_free for a in ax]
         return out
@@ -409,6 +451,8 @@ class ParamMap(eqx.Module):
             J0 = np.asarray(self.prior_inertia)[list(self.inertia_bodies)]
             sc = np.trace(J0, axis1=1, axis2=2) / 3 * float(self.prior_inertia_sd)
             out["inertia"] = np.repeat(sc, 6)
+        if self.axis_joints:
+            out["axis"] = np.full(2 * len(self.axis_joints), float(self.prior_axis_sd))
         if self.marker_free:
             out["marker"] = np.full(3 * len(self.marker_free), float(self.prior_marker_sd))
         return out
@@ -453,6 +497,7 @@ def param_map(
     com_axes: str = "xyz",
     inertia: str = "scale",
     joint_centres: bool | Sequence = False,
+    joint_axes: bool | Sequence = False,
     markers: bool | Sequence = False,
     ntrial: int = 0,
     ncontact: int = 0,
@@ -466,6 +511,7 @@ def param_map(
     joint_sd: float = 0.02,
     marker_sd: float = 0.01,
     com_param: str = "moment",
+    axis_sd: float = 0.1,
 ) -> ParamMap:
     """Build a :class:`ParamMap` for ``skel``.
 
@@ -476,6 +522,8 @@ def param_map(
         com_axes: which body-frame axes of the CoM offsets are free, e.g. ``"xz"``.
         inertia: ``"fixed"``, ``"scale"`` (with mass) or ``"cholesky"`` (free, physical).
         joint_centres: free joint centres (bodies other than roots): True, False, or names.
+        joint_axes: free hinge axes: True (every body jointed by one hinge only), False, or
+            names of such bodies.
         markers: free marker offsets: True, False, or marker names.
         ntrial: number of trials (per-trial parameters).
         ncontact: number of contacts with an estimated medial-lateral force.
@@ -490,6 +538,7 @@ def param_map(
         marker_sd: prior SD of marker offsets [m].
         com_param: ``"moment"`` (free first moment m c, the default) or ``"offset"`` (free CoM
             offset); see the module docstring.
+        axis_sd: prior SD of the hinge-axis tilts [rad].
 
     Returns:
         The :class:`ParamMap`.
@@ -505,6 +554,7 @@ def param_map(
     axes = tuple(sorted({"xyz".index(c) for c in com_axes}))
     ib = cb if inertia == "cholesky" else ()
     jb = _resolve(skel, joint_centres, "joint_centres", exclude_root=True)
+    aj = _single_hinges(skel, joint_axes)
     if markers is True:
         mk = tuple(range(len(skel.marker_names)))
     elif not markers:
@@ -544,4 +594,50 @@ def param_map(
         prior_joint_sd=jnp.full((skel.nbody, 3), joint_sd, dt),
         prior_marker_sd=jnp.asarray(marker_sd, dt),
         com_param=com_param,
+        axis_joints=aj,
+        joint_names=tuple(j.name for j in skel.joints),
+        axis_basis=jnp.asarray(
+            np.stack([_normal_pair(np.asarray(skel.joints[j].axis, float)) for j in aj])
+            if aj
+            else np.zeros((0, 2, 3)),
+            dt,
+        ),
+        prior_axis_sd=jnp.asarray(axis_sd, dt),
     )
+
+
+def _normal_pair(a) -> np.ndarray:
+    """Two orthonormal vectors normal to ``a`` (2, 3)."""
+    a = a / np.linalg.norm(a)
+    ref = np.eye(3)[int(np.argmin(np.abs(a)))]
+    e1 = np.cross(a, ref)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(a, e1)])
+
+
+def _single_hinges(skel: Skeleton, which) -> tuple[int, ...]:
+    """Joint indices of the hinges that are their body's only joint, for ``which`` bodies."""
+    if which is False or which is None:
+        return ()
+    by_body: dict[int, list[int]] = {}
+    for j, b in enumerate(skel.joint_body):
+        by_body.setdefault(b, []).append(j)
+    single = {
+        b: js[0] for b, js in by_body.items() if len(js) == 1 and skel.joints[js[0]].kind == "hinge"
+    }
+    if which is True:
+        return tuple(sorted(single.values()))
+    if isinstance(which, str):
+        raise ValueError(f"`joint_axes` must be True, False or a list of body names, got {which!r}")
+    out = []
+    for name in which:
+        b = skel.body_index(name)
+        if b not in single:
+            kinds = [skel.joints[j].kind for j in by_body.get(b, [])]
+            raise ValueError(
+                f"`joint_axes`: body '{name}' is not jointed by a single hinge (its joints: "
+                f"{kinds or 'none'}); bodies that are: "
+                f"{', '.join(skel.body_names[k] for k in sorted(single))}"
+            )
+        out.append(single[b])
+    return tuple(sorted(out))

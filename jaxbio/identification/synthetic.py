@@ -101,12 +101,14 @@ class Truth:
         mass: true masses [kg] (nbody,).
         com_ref: true CoM offsets in the *reference* body frame (before joint moves) [m].
         joint: true joint-centre offsets in the parent frame [m] (nbody, 3), zero for roots.
+        axis: true unit axes of the tilted hinges (body frame), by joint index.
     """
 
     skeleton: Skeleton
     mass: np.ndarray
     com_ref: np.ndarray
     joint: np.ndarray
+    axis: dict = field(default_factory=dict)
 
 
 def perturb(
@@ -117,6 +119,8 @@ def perturb(
     com_rel: float = 0.2,
     com_abs: float = 0.01,
     joint_range: tuple[float, float] = (0.01, 0.03),
+    axis_deg: float = 0.0,
+    axis_rng: np.random.Generator | None = None,
 ) -> Truth:
     """A "true" skeleton that differs from ``skel`` (the tables) as a real subject would.
 
@@ -126,7 +130,10 @@ def perturb(
     Inertias about the CoM scale with mass. Joint centres (every non-root body) move by a
     random direction of length uniform in ``joint_range``, within both segments (the body's
     CoM, markers and child joints keep their anatomical place), as in
-    :class:`jaxbio.identification.ParamMap`.
+    :class:`jaxbio.identification.ParamMap`. With ``axis_deg > 0``, the axis of every hinge that
+    is its body's only joint (a knee, an elbow) tilts in a random direction by an angle uniform
+    in [axis_deg / 2, axis_deg] degrees, drawn from ``axis_rng`` (default ``rng``, after all
+    other draws) so that the rest of the truth does not depend on it.
     """
     m0 = np.asarray(skel.mass, float)
     M = m0.sum()
@@ -165,7 +172,24 @@ def perturb(
         skel,
         tuple(jnp.asarray(x) for x in (m, com, J, body_pos, mpos)),
     )
-    return Truth(truth, m, com_ref, d)
+    axes = {}
+    if axis_deg > 0:
+        from .params import _normal_pair, _single_hinges
+
+        r = rng if axis_rng is None else axis_rng
+        for j in _single_hinges(skel, True):
+            a0 = np.asarray(skel.joints[j].axis, float)
+            a0 = a0 / np.linalg.norm(a0)
+            e = _normal_pair(a0)
+            phi = r.uniform(0, 2 * np.pi)
+            ang = np.radians(r.uniform(0.5 * axis_deg, axis_deg))
+            axes[j] = np.cos(ang) * a0 + np.sin(ang) * (np.cos(phi) * e[0] + np.sin(phi) * e[1])
+        truth = eqx.tree_at(
+            lambda s: tuple(s.joints[j].axis for j in axes),
+            truth,
+            tuple(jnp.asarray(v, truth.joints[j].axis.dtype) for j, v in axes.items()),
+        )
+    return Truth(truth, m, com_ref, d, axes)
 
 
 # ---- trial designs ------------------------------------------------------------------------
