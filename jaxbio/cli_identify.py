@@ -1377,10 +1377,15 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
     # ML force: estimate vs measured (or true)
     if cfg["identify"]["estimate_ml"]:
         rows = []
-        pooled = {"est": [], "ref": [], "ref2": [], "inside": []}
+        pooled = {"est": [], "ref": [], "ref2": [], "inside": [], "kinematic": []}
         for k, tr in enumerate(trials):
             n = len(tr["time"])
             est = f_a[k, :n, :, ml].sum(-1)
+            # the kinematics-only reading: body mass times the ML acceleration of the CoM of
+            # the starting model (the ML root-force residual before the fit, whose ML force is
+            # zero), set to zero off contact
+            on_floor = np.asarray(tr["contact"]).reshape(n, -1).any(-1)
+            kinematic = np.where(on_floor, np.asarray(res_b[k, :n, ml]), 0.0)
             ref_key = (
                 "true_force"
                 if "true_force" in tr
@@ -1391,6 +1396,7 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
             ref = np.asarray(tr[ref_key])[:, :, ml].sum(-1)
             pooled["est"].append(est)
             pooled["ref"].append(ref)
+            pooled["kinematic"].append(kinematic)
             row = {"trial": tr["name"], **_error_stats(est, ref, ref_key)}
             tse = None if dyn.uncertainty is None else dyn.uncertainty.ml_total_se
             if tse is not None:
@@ -1445,6 +1451,12 @@ def _pooled_ml(rows, pooled) -> dict:
     if len(pooled["ref2"]) == len(pooled["est"]):
         ref2 = np.concatenate([r for _, r in pooled["ref2"]])
         out["also"] = _error_stats(est, ref2, pooled["ref2"][0][0])
+    # the same error of two readings without identification, for scale
+    ref = np.concatenate(pooled["ref"])
+    out["baselines"] = {
+        "zero_N": _rms(ref),
+        "kinematic_com_N": _rms(np.concatenate(pooled["kinematic"]) - ref),
+    }
     return out
 
 
@@ -1861,6 +1873,13 @@ def results_table(summary: dict) -> str:
                 else ""
             )
         )
+        if "baselines" in a:
+            b = a["baselines"]
+            lines.append(
+                f"  for scale, the same RMS of a zero estimate: {b['zero_N']:.2f} N; of body mass "
+                f"x the kinematic CoM's ML acceleration (table model, zero off contact): "
+                f"{b['kinematic_com_N']:.2f} N"
+            )
     te = summary.get("truth_errors")
     if te:
         t = te["targets"]

@@ -123,6 +123,10 @@ def test_ml_force_csv_holds_the_estimate_that_the_summary_scores(run):
     for key in ("rms_N", "peak_N", "within_2se"):
         np.testing.assert_allclose(pooled[key], ml[key], rtol=1e-12)
     np.testing.assert_allclose(pooled["also"]["rms_N"], ml["also"]["rms_N"], rtol=1e-12)
+    # for scale: a zero estimate scores the reference's own RMS
+    np.testing.assert_allclose(pooled["baselines"]["zero_N"], np.sqrt(np.mean(ref**2)), rtol=1e-5)
+    assert np.isfinite(pooled["baselines"]["kinematic_com_N"])
+    assert pooled["baselines"]["kinematic_com_N"] > 0
 
 
 def test_existing_output_is_not_overwritten_without_the_flag(run, capsys):
