@@ -11,7 +11,12 @@ B. the medial-lateral GRF estimated from kinematics plus the measured vertical a
    (SDs, knot spacing, priors, cutoff) are those of the synthetic study; none was tuned on this
    comparison.
 
-    python experiments/identify_running.py [--out DIR]
+With ``--ik``, both parts take their coordinates from jaxbio's IK of the markers instead
+(``opensim.ik_setup``, the shipped Setup_IK.xml): the model's tracked markers are first
+registered on their segments from the running trial itself (the repository's registered model
+is missing: the shipped model fits its markers to ~8 cm RMS), then the IK runs on every frame.
+
+    python experiments/identify_running.py [--out DIR] [--ik]
 """
 
 import argparse
@@ -34,6 +39,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "identify_running.toml"))
     ap.add_argument("--out", default=str(ROOT / "outputs" / "identify_running"))
+    ap.add_argument(
+        "--ik",
+        action="store_true",
+        help="coordinates from jaxbio's IK after marker registration, not the OpenSim .mot",
+    )
     args = ap.parse_args(argv)
     if not DATA.is_dir():
         print(f"data not found: {DATA}", file=sys.stderr)
@@ -45,8 +55,9 @@ def main(argv=None) -> int:
 
     base_dir = Path(args.config).resolve().parent
     results = {}
+    extra = ['opensim.ik_setup="' + str(DATA / "Setup_IK.xml") + '"'] if args.ik else []
     for part, sets in (("A_segments", ["identify.estimate_ml=false"]), ("B_ml_force", [])):
-        cfg = cli_identify.load_config(args.config, sets)
+        cfg = cli_identify.load_config(args.config, sets + extra)
         out = Path(f"{args.out}_{part}")
         with atomic_output_dir(out, overwrite=True) as tmp:
             results[part] = cli_identify.run(cfg, tmp, base_dir=base_dir, say=say)

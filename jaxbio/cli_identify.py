@@ -11,8 +11,11 @@ optimiser, steps and precision, and the output folder. The pipeline:
 
 1. **joint centres** (optional, needs markers): over-determinate kinematics: marker error at the
    least-squares pose of every frame (variable projection) over the joint-centre offsets;
-2. **kinematics**: inverse kinematics with the calibrated skeleton (synthetic) or the given
-   coordinates (OpenSim), the same zero-lag low-pass on kinematics and forces, quintic-spline
+2. **kinematics**: inverse kinematics with the calibrated skeleton (synthetic), the given
+   coordinates (OpenSim), or jaxbio's IK of the OpenSim trial's markers after the model's
+   markers are registered on the trial itself (``opensim.ik_setup``; the coordinates are
+   written as ``ik.mot``); the same zero-lag low-pass on kinematics and forces (forces
+   recorded faster than the frames are low-passed at their own rate first), quintic-spline
    derivatives;
 3. **segment parameters**: masses, CoM offsets and (optionally) the medial-lateral ground
    reaction by CoM-trajectory error + root residuals + priors (:func:`jaxbio.identification.fit`);
@@ -139,7 +142,30 @@ SCHEMA = Table(
         "opensim": Table(
             {
                 "enabled": _opt(bool, False, "read an OpenSim trial"),
-                "coordinates": _opt(str, "", "coordinates (.mot), relative to the config"),
+                "coordinates": _opt(
+                    str,
+                    "",
+                    "coordinates (.mot), relative to the config; not needed with ik_setup",
+                ),
+                "ik_setup": _opt(
+                    str,
+                    "",
+                    "OpenSim IK setup (.xml): compute the coordinates with jaxbio's IK from its "
+                    "markers and tasks instead of reading them",
+                ),
+                "markers": _opt(str, "", "marker file (.trc) replacing the IK setup's"),
+                "register_markers": _opt(
+                    bool,
+                    True,
+                    "with ik_setup: first place the model's tracked markers on the segments "
+                    "from the trial itself (free offsets, every 10th frame), then IK",
+                ),
+                "marker_sd": _opt(
+                    float,
+                    0.03,
+                    "prior SD of the marker offsets in that registration [m]",
+                    positive=True,
+                ),
                 "external_loads": _opt(str, "", "ExternalLoads (.xml), relative to the config"),
                 "start": _opt(float, None, "first time [s]"),
                 "end": _opt(float, None, "last time [s]"),
@@ -1032,7 +1058,7 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
         if cfg["synthetic"]["generator"] == "mjx":
             summary["mjx_simulation"] = [{"trial": t["name"], **t["mjx"]} for t in trials]
     else:
-        trials = opensim_trials(cfg, base, info, base_dir, say)
+        trials = opensim_trials(cfg, base, info, base_dir, say, ik_out=Path(out) / "ik.mot")
     skel = base
     kin_sol = q_init = None
     use_markers = all("markers" in t for t in trials)
@@ -1081,16 +1107,34 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
     return summary
 
 
-def opensim_trials(cfg, base, info, base_dir: Path, say):
-    """Trials (q, qd, qdd, contact loads) of an OpenSim recording (``[opensim]`` table)."""
+def opensim_trials(cfg, base, info, base_dir: Path, say, ik_out: Path | None = None):
+    """Trials (q, qd, qdd, contact loads) of an OpenSim recording (``[opensim]`` table).
+
+    With ``opensim.ik_setup``, the coordinates come from :func:`ik_from_markers`, written to
+    ``ik_out`` (a temporary file if None).
+    """
     from . import opensim_id as oid
 
     oc = cfg["opensim"]
     if info is None:
         raise ConfigError(["opensim.enabled needs model.source = 'osim'"], "config")
-    mot = (base_dir / oc["coordinates"]).resolve()
     xml = (base_dir / oc["external_loads"]).resolve()
-    inputs = oid.load_id_inputs((base, info), str(mot), str(xml))
+    tmp = None
+    if oc["ik_setup"]:
+        if ik_out is None:
+            tmp = tempfile.TemporaryDirectory()
+            ik_out = Path(tmp.name) / "ik.mot"
+        mot = Path(ik_out)
+        ik_from_markers(base, info, oc, base_dir, mot, say)
+    else:
+        if not oc["coordinates"]:
+            raise ConfigError(["opensim: give `coordinates` (.mot) or `ik_setup`"], "config")
+        mot = (base_dir / oc["coordinates"]).resolve()
+    try:
+        inputs = oid.load_id_inputs((base, info), str(mot), str(xml))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
     rng = (
         oc["start"] if oc["start"] is not None else -math.inf,
         oc["end"] if oc["end"] is not None else math.inf,
@@ -1204,6 +1248,101 @@ def opensim_trials(cfg, base, info, base_dir: Path, say):
     used = sum(len(t["time"]) for t in trials)
     say(f"opensim: {len(trials)} trial(s), {used} of {T} frames from {mot.name} and {xml.name}")
     return trials
+
+
+def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: int = 10):
+    """Coordinates of an OpenSim trial by jaxbio's IK, written to ``out_mot``.
+
+    The IK setup ``oc["ik_setup"]`` gives the marker file (or ``oc["markers"]``) and the
+    tasks. With ``oc["register_markers"]``, the model's tracked markers are first placed on
+    their segments from the trial itself: their offsets are free (Gaussian prior of SD
+    ``oc["marker_sd"]``) and fitted to every ``stride``-th frame by variable projection over
+    the per-frame poses, as OpenSim's marker placement does on a static trial; the IK then
+    runs on the registered model. Returns ``(marker RMS before, after)`` [m].
+    """
+    import jax.numpy as jnp
+
+    from .cli_ik import ik_problem
+    from .identification import losses as L
+    from .identification import params as PM
+    from .identification.fit import fit
+    from .inverse_kinematics import inverse_kinematics
+    from .io.opensim_files import Table, coordinates_to_degrees, read_table, read_trc, write_mot
+    from .io.opensim_setup import read_ik_setup
+
+    setup = (base_dir / oc["ik_setup"]).resolve()
+    if not setup.is_file():
+        raise FileNotFoundError(f"opensim.ik_setup: file not found: '{setup}'")
+    st = read_ik_setup(setup)
+    trc = (base_dir / oc["markers"]).resolve() if oc["markers"] else st.marker_file
+    if trc is None or not Path(trc).is_file():
+        raise FileNotFoundError(f"opensim: marker file not found: '{trc}'")
+    trial = read_trc(trc)
+    ctable = None
+    if any(t.kind == "coordinate" and t.apply and t.value_type == "from_file" for t in st.tasks):
+        ctable = read_table(st.coordinate_file)
+    prob = ik_problem(base, info, trial, st.tasks, ctable, rows=np.arange(len(trial.time)))
+    targets = jnp.asarray(prob["targets"], base.marker_pos.dtype)
+    tracked = np.asarray(prob["weights"]) > 0
+
+    def solve(skel):
+        res = inverse_kinematics(
+            skel,
+            targets,
+            prob["weights"],
+            coordinate_tasks=prob["coordinate_tasks"],
+            q0=prob["q0"],
+            lower=prob["lower"],
+            upper=prob["upper"],
+            locked=prob["locked"],
+            expand=prob["expand"],
+        )
+        e = np.asarray(res.marker_error)[:, tracked]
+        return np.asarray(res.q), float(np.sqrt(np.nanmean(e**2)))
+
+    t0 = time.time()
+    q, rms0 = solve(base)
+    say(f"opensim: IK of {Path(trc).name} ({len(q)} frames): marker RMS {1e3 * rms0:.1f} mm")
+    rms1 = rms0
+    if oc["register_markers"]:
+        mk = np.array(prob["targets"][::stride])
+        mk[:, ~tracked] = np.nan
+        dt = float(np.mean(np.diff(prob["time"]))) * stride
+        batch = L.make_batch(
+            [{"time": dt * np.arange(len(mk)), "q": q[::stride], "markers": mk}],
+            base,
+            contact_bodies=(),
+            use_markers=True,
+            cache_motion=False,
+        )
+        names = [n for n, k in zip(base.marker_names, tracked, strict=True) if k]
+        pm = PM.param_map(
+            base,
+            masses=False,
+            com=False,
+            markers=names,
+            marker_sd=oc["marker_sd"],
+            ntrial=1,
+            trial_state=False,
+        )
+        loss = L.Loss((L.MarkerError(1.0, 0.01, iterations=5), L.Prior(1.0)))
+        sol = fit(pm, loss, batch, skeleton=base, max_steps=15, tol=1e-9, throw=False,
+                  progress=False)  # fmt: skip
+        if sol.status == "diverged":
+            raise RuntimeError(f"opensim: marker registration diverged: {sol.message}")
+        moved = np.linalg.norm(np.asarray(sol.theta["body"]["marker"]) * 0.01, axis=1)
+        q, rms1 = solve(sol.skeleton)
+        say(
+            f"opensim: {len(names)} markers registered on {len(mk)} frames (moved by a median "
+            f"{1e3 * np.median(moved):.0f} mm, at most {1e3 * moved.max():.0f} mm); IK marker "
+            f"RMS {1e3 * rms0:.1f} -> {1e3 * rms1:.1f} mm ({time.time() - t0:.0f} s)"
+        )
+    order = list(info.osim_order)
+    labels = tuple(info.coordinate_names[i] for i in order)
+    kinds = {c.name: c.motion_type for c in info.coordinates}
+    table = coordinates_to_degrees(Table(labels=labels, data=q[:, order], time=prob["time"]), kinds)
+    write_mot(out_mot, table.time, table.labels, table.data, in_degrees=True)
+    return rms0, rms1
 
 
 def _antialiased_inputs(inputs, times, cutoff: float, say):

@@ -266,3 +266,64 @@ def test_identified_mjcf_carries_tilted_hinge_axes(tmp_path):
         np.testing.assert_allclose(back.joints[j].axis, new.joints[j].axis, atol=1e-9)
         assert not np.allclose(back.joints[j].axis, skel.joints[j].axis, atol=1e-3)
     assert src.read_text() == MINI
+
+
+def test_markers_registered_on_the_trial_itself_before_ik(shared_data, tmp_path):
+    """Misplaced model markers are moved back onto their segments by the registration."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from jaxbio import cli_identify as ci
+    from jaxbio import opensim_id as oid
+    from jaxbio.io.opensim import load_osim_with_info, world_to_osim
+    from jaxbio.io.opensim_files import read_table, write_trc
+    from jaxbio.io.opensim_setup import read_ik_setup
+
+    d = shared_data / "opensim_hamner2010_running"
+    if not d.is_dir():
+        pytest.skip("Hamner running data not found")
+    model = d / "outputReference" / "subject02_scaled.osim"
+    skel, info = load_osim_with_info(model)
+    st = read_ik_setup(d / "Setup_IK.xml")
+    # a motion the model fits: the model's own markers along 120 frames of OpenSim's IK
+    inp = oid.load_id_inputs(
+        (skel, info), str(d / "produced_opensim46" / "subject02_running_ik_opensim46.mot")
+    )
+    q = inp.q[:120]
+    pos = np.asarray(jax.vmap(lambda x: jaxbio.marker_positions(skel, x))(jnp.asarray(q)))
+    tracked = [t.name for t in st.tasks if t.kind == "marker" and t.apply and t.weight > 0]
+    names = [n for n in skel.marker_names if n in tracked]
+    idx = [skel.marker_names.index(n) for n in names]
+    # the model used for IK has three markers misplaced on their segments by 4-6 cm
+    moved = {"R.Shank.Front": [0.04, 0.0, 0.0], "L.Thigh.Rear": [0.0, -0.05, 0.02],
+             "Sternum": [0.0, 0.0, 0.06]}  # fmt: skip
+    bad = skel
+    for n, v in moved.items():
+        k = skel.marker_names.index(n)
+        bad = eqx_set_marker(bad, k, np.asarray(skel.marker_pos[k]) + v)
+    trc = tmp_path / "trial.trc"
+    write_trc(trc, (inp.time[:120], tuple(names), np.asarray(world_to_osim(pos[:, idx]))))
+    before = trc.read_bytes()
+    oc = {"ik_setup": str(d / "Setup_IK.xml"), "markers": str(trc), "register_markers": False,
+          "marker_sd": 0.03}  # fmt: skip
+    msgs = []
+    r0, _ = ci.ik_from_markers(bad, info, oc, tmp_path, tmp_path / "plain.mot", msgs.append)
+    oc["register_markers"] = True
+    r_a, r_b = ci.ik_from_markers(bad, info, oc, tmp_path, tmp_path / "ik.mot", msgs.append)
+    assert r0 == pytest.approx(r_a)
+    assert r0 > 0.01  # the misplaced markers: over 1 cm RMS
+    assert r_b < 0.1 * r0 and r_b < 2e-3, (r0, r_b)
+    assert "registered" in msgs[-1]
+    # the written coordinates are OpenSim's file format, one row per frame
+    table = read_table(tmp_path / "ik.mot")
+    assert table.data.shape[0] == 120
+    assert trc.read_bytes() == before  # the input is left as it was
+
+
+def eqx_set_marker(skel, k, p):
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    return eqx.tree_at(lambda s: s.marker_pos, skel, skel.marker_pos.at[k].set(jnp.asarray(p)))
