@@ -1,8 +1,8 @@
 """Running (Hamner et al. 2010, subject 02): segment parameters and the ML ground reaction.
 
-Two runs of the `jaxbio identify` pipeline on configs/identify_running.toml (OpenSim 4.6 IK of
-the shipped scaled model, GRF of both feet, 15 Hz low-pass on kinematics and forces, trials of
-1.5 s between 0.5 and 9.5 s):
+Two runs of the `jaxbio identify` pipeline on configs/identify_running.toml (jaxbio's IK of the
+markers with Setup_IK.xml after the shipped model's markers are registered on the trial, GRF of
+both feet, 15 Hz low-pass on kinematics and forces, trials of 1.5 s between 0.5 and 9.5 s):
 
 A. masses and CoM offsets from the floating-base residuals and CoM trajectories with the full
    measured GRF: residual RMS before/after and the parameter changes with their SE;
@@ -11,12 +11,12 @@ B. the medial-lateral GRF estimated from kinematics plus the measured vertical a
    (SDs, knot spacing, priors, cutoff) are those of the synthetic study; none was tuned on this
    comparison.
 
-With ``--ik``, both parts take their coordinates from jaxbio's IK of the markers instead
-(``opensim.ik_setup``, the shipped Setup_IK.xml): the model's tracked markers are first
-registered on their segments from the running trial itself (the repository's registered model
-is missing: the shipped model fits its markers to ~8 cm RMS), then the IK runs on every frame.
+The model's tracked markers are registered on their segments from the running trial itself
+because the repository's registered model is missing (the shipped model fits its markers to
+~8 cm RMS). With ``--opensim-ik``, both parts take OpenSim 4.6's IK of the shipped model (the
+``.mot`` of ``produced_opensim46``) instead.
 
-    python experiments/identify_running.py [--out DIR] [--ik]
+    python experiments/identify_running.py [--out DIR] [--opensim-ik]
 """
 
 import argparse
@@ -40,9 +40,9 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "identify_running.toml"))
     ap.add_argument("--out", default=str(ROOT / "outputs" / "identify_running"))
     ap.add_argument(
-        "--ik",
+        "--opensim-ik",
         action="store_true",
-        help="coordinates from jaxbio's IK after marker registration, not the OpenSim .mot",
+        help="coordinates from OpenSim's IK of the shipped model (.mot), not jaxbio's IK",
     )
     args = ap.parse_args(argv)
     if not DATA.is_dir():
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
 
     base_dir = Path(args.config).resolve().parent
     results = {}
-    extra = ['opensim.ik_setup="' + str(DATA / "Setup_IK.xml") + '"'] if args.ik else []
+    extra = ['opensim.ik_setup=""'] if args.opensim_ik else []
     for part, sets in (("A_segments", ["identify.estimate_ml=false"]), ("B_ml_force", [])):
         cfg = cli_identify.load_config(args.config, sets + extra)
         out = Path(f"{args.out}_{part}")

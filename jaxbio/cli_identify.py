@@ -1266,7 +1266,7 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     from .identification import losses as L
     from .identification import params as PM
     from .identification.fit import fit
-    from .inverse_kinematics import inverse_kinematics
+    from .inverse_kinematics import _as_mask, inverse_kinematics
     from .io.opensim_files import Table, coordinates_to_degrees, read_table, read_trc, write_mot
     from .io.opensim_setup import read_ik_setup
 
@@ -1325,7 +1325,9 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
             ntrial=1,
             trial_state=False,
         )
-        loss = L.Loss((L.MarkerError(1.0, 0.01, iterations=5), L.Prior(1.0)))
+        # the poses of the registration keep the IK's locked coordinates where they are
+        locked = tuple(int(i) for i in np.nonzero(_as_mask(base, prob["locked"], "locked"))[0])
+        loss = L.Loss((L.MarkerError(1.0, 0.01, iterations=5, locked=locked), L.Prior(1.0)))
         sol = fit(pm, loss, batch, skeleton=base, max_steps=15, tol=1e-9, throw=False,
                   progress=False)  # fmt: skip
         if sol.status == "diverged":

@@ -223,7 +223,9 @@ def test_recorded_running_is_split_into_trials_at_flight_phases(shared_data):
     msgs = []
     trials = {}
     for on in (True, False):
-        cfg = ci.load_config(cfg_path, [f"opensim.split_in_flight={str(on).lower()}"])
+        # OpenSim's coordinates (the .mot): the same contact phases, without the IK's cost
+        sets = [f"opensim.split_in_flight={str(on).lower()}", 'opensim.ik_setup=""']
+        cfg = ci.load_config(cfg_path, sets)
         base, info, _ = ci._load_model(cfg, cfg_path.parent)
         trials[on] = ci.opensim_trials(cfg, base, info, cfg_path.parent, msgs.append)
     rate = 1.0 / (trials[False][0]["time"][1] - trials[False][0]["time"][0])

@@ -344,16 +344,32 @@ def test_loss_term_gradients(mini, grad_problem, term):
         np.testing.assert_allclose(jvp(vec, d), fd, rtol=2e-6, atol=1e-8)
 
 
-def test_ik_refine_projected_jacobian(mini):
-    # at a zero-residual optimum, the implicit derivative of the refined pose is exact
+@pytest.mark.parametrize("locked", [(), (8, 11)], ids=["free", "locked"])
+def test_ik_refine_projected_jacobian(mini, locked):
+    # at a zero-residual optimum, the implicit derivative of the refined pose is exact; locked
+    # coordinates stay at the start (and so have no derivative)
     rng = np.random.default_rng(5)
     _, q, _, _ = _random_state(mini, rng, 1)
     m = jaxbio.marker_positions(mini, q[0])
     w = jnp.ones(m.shape[0])
+    q_start = jnp.asarray(q[0])
+    if locked:
+        # start away from the optimum in the free coordinates only
+        free = np.ones(mini.nq, bool)
+        free[:7] = False
+        free[[v + 1 for v in locked]] = False  # hinges: q index = v index + 1 past the root
+        q_start = jnp.where(jnp.asarray(free), q_start + 0.05, q_start)
 
     def pose(bp):
         sk = eqx.tree_at(lambda s: s.body_pos, mini, bp)
-        return ik.refine(sk, m, w, jnp.asarray(q[0]), 8)
+        return ik.refine(sk, m, w, q_start, 12, 1e-6, locked)
+
+    if locked:
+        q_hat = fjit(pose, fast_compile=True)(jnp.asarray(mini.body_pos))
+        np.testing.assert_array_equal(
+            np.asarray(q_hat)[[v + 1 for v in locked]], q[0][[v + 1 for v in locked]]
+        )
+        np.testing.assert_allclose(q_hat, q[0], atol=1e-7)
 
     bp = jnp.asarray(mini.body_pos)
     d = jnp.asarray(rng.standard_normal(bp.shape)) * 1e-2

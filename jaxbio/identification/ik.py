@@ -44,19 +44,23 @@ def _residual(skel, meas, weight, q):
     return ((marker_positions(skel, q) - meas) * weight[:, None]).ravel()
 
 
-def _jacobian(skel, weight, q):
+def _jacobian(skel, weight, q, locked=()):
     """Jacobian of :func:`_residual` in the tangent space of :func:`integrate_q`.
 
     The geometric marker Jacobian: one forward pass, ~12x cheaper than forward-mode autodiff
-    over the nv tangents.
+    over the nv tangents. The columns of ``locked`` speeds (indices) are zero: with the
+    damping, their steps and implicit derivatives vanish.
     """
-    return (marker_velocity_jacobian(skel, q) * weight[:, None, None]).reshape(-1, skel.nv)
+    J = (marker_velocity_jacobian(skel, q) * weight[:, None, None]).reshape(-1, skel.nv)
+    if locked:
+        J = J.at[:, jnp.asarray(locked)].set(0.0)
+    return J
 
 
-def _step(skel, meas, weight, q, damping):
+def _step(skel, meas, weight, q, damping, locked=()):
     """One damped Gauss-Newton step in the tangent space; returns the new q."""
     r = _residual(skel, meas, weight, q)
-    J = _jacobian(skel, weight, q)
+    J = _jacobian(skel, weight, q, locked)
     H = J.T @ J
     mu = damping * jnp.trace(H) / skel.nv + 1e-12
     dq = -jnp.linalg.solve(H + mu * jnp.eye(skel.nv, dtype=q.dtype), J.T @ r)
@@ -70,6 +74,7 @@ def solve(
     q0: Float[Array, " nq"],
     iterations: int = 10,
     damping: float = 1e-6,
+    locked: tuple[int, ...] = (),
 ) -> Float[Array, " nq"]:
     """Least-squares pose of one frame from marker positions (``iterations`` GN steps).
 
@@ -81,6 +86,7 @@ def solve(
         q0: starting configuration (nq,).
         iterations: number of Gauss-Newton steps.
         damping: Levenberg damping relative to the mean diagonal of J^T J.
+        locked: speed indices (``nv`` layout) held at ``q0`` (locked coordinates).
 
     Returns:
         The configuration (nq,).
@@ -89,26 +95,27 @@ def solve(
         return q0
     # a loop primitive, not a Python loop: one copy of the step in the compiled program
     return jax.lax.fori_loop(
-        0, iterations, lambda _, q: _step(skel, markers, weight, q, damping), q0
+        0, iterations, lambda _, q: _step(skel, markers, weight, q, damping, locked), q0
     )
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(4, 5))
-def refine(skel, markers, weight, q0, iterations=3, damping=1e-6):
+@partial(jax.custom_jvp, nondiff_argnums=(4, 5, 6))
+def refine(skel, markers, weight, q0, iterations=3, damping=1e-6, locked=()):
     """:func:`solve` from ``q0`` with the implicit (variable-projection) derivative.
 
     Derivatives flow to ``skel`` and ``markers``; none flows to ``q0`` or ``weight``.
+    ``locked`` speeds stay at ``q0`` (and have no derivative).
     """
-    return solve(skel, markers, weight, jax.lax.stop_gradient(q0), iterations, damping)
+    return solve(skel, markers, weight, jax.lax.stop_gradient(q0), iterations, damping, locked)
 
 
 @refine.defjvp
-def _refine_jvp(iterations, damping, primals, tangents):
+def _refine_jvp(iterations, damping, locked, primals, tangents):
     skel, meas, weight, q0 = primals
     t_skel, t_meas, _, _ = tangents
-    q = refine(skel, meas, weight, q0, iterations, damping)
+    q = refine(skel, meas, weight, q0, iterations, damping, locked)
     z = jnp.zeros(skel.nv, q.dtype)
-    J = _jacobian(skel, weight, q)
+    J = _jacobian(skel, weight, q, locked)
     _, dr = jax.jvp(lambda s, m: _residual(s, m, weight, q), (skel, meas), (t_skel, t_meas))
     H = J.T @ J
     # the implicit derivative of the minimiser: no Levenberg damping here (it would bias the

@@ -602,11 +602,14 @@ class MarkerError(AbstractTerm):
         weight: term weight.
         sigma: nominal marker noise SD [m].
         iterations: Gauss-Newton steps of the per-frame pose refinement from ``batch.q``.
+        locked: speed indices (``nv`` layout) that the refinement holds at ``batch.q``
+            (locked coordinates of the model).
     """
 
     weight: float = 1.0
     sigma: float = 1e-3
     iterations: int = eqx.field(static=True, default=3)
+    locked: tuple[int, ...] = eqx.field(static=True, default=())
     name: ClassVar[str] = "marker_error"
 
     def residuals(self, ctx: TrialContext):
@@ -617,7 +620,7 @@ class MarkerError(AbstractTerm):
         from ..kinematics import marker_positions
 
         def frame(m, w, q0):
-            q = ik.refine(ctx.skel, m, w, q0, self.iterations)
+            q = ik.refine(ctx.skel, m, w, q0, self.iterations, 1e-6, self.locked)
             return ((marker_positions(ctx.skel, q) - m) * w[:, None]).ravel()
 
         r = jax.vmap(frame)(b.markers, b.marker_weight, b.q)
