@@ -1260,13 +1260,11 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     the per-frame poses, as OpenSim's marker placement does on a static trial; the IK then
     runs on the registered model. Returns ``(marker RMS before, after)`` [m].
     """
-    import jax.numpy as jnp
-
-    from .cli_ik import ik_problem
+    from .cli_ik import ik_problem, solve_ik_problem
     from .identification import losses as L
     from .identification import params as PM
     from .identification.fit import fit
-    from .inverse_kinematics import _as_mask, inverse_kinematics
+    from .inverse_kinematics import _as_mask
     from .io.opensim_files import Table, coordinates_to_degrees, read_table, read_trc, write_mot
     from .io.opensim_setup import read_ik_setup
 
@@ -1282,21 +1280,10 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     if any(t.kind == "coordinate" and t.apply and t.value_type == "from_file" for t in st.tasks):
         ctable = read_table(st.coordinate_file)
     prob = ik_problem(base, info, trial, st.tasks, ctable, rows=np.arange(len(trial.time)))
-    targets = jnp.asarray(prob["targets"], base.marker_pos.dtype)
     tracked = np.asarray(prob["weights"]) > 0
 
     def solve(skel):
-        res = inverse_kinematics(
-            skel,
-            targets,
-            prob["weights"],
-            coordinate_tasks=prob["coordinate_tasks"],
-            q0=prob["q0"],
-            lower=prob["lower"],
-            upper=prob["upper"],
-            locked=prob["locked"],
-            expand=prob["expand"],
-        )
+        res = solve_ik_problem(skel, prob)
         e = np.asarray(res.marker_error)[:, tracked]
         return np.asarray(res.q), float(np.sqrt(np.nanmean(e**2)))
 

@@ -114,6 +114,29 @@ def _frame_range(times: np.ndarray, time_range) -> np.ndarray:
     return np.arange(i0, i1 + 1)
 
 
+def solve_ik_problem(skel, prob: dict, **kwargs):
+    """:func:`jaxbio.inverse_kinematics` on the arrays of :func:`ik_problem`.
+
+    ``kwargs`` (``tol``, ``max_iter``, ``progress``...) are passed on.
+    """
+    import jax.numpy as jnp
+
+    from .inverse_kinematics import inverse_kinematics
+
+    return inverse_kinematics(
+        skel,
+        jnp.asarray(prob["targets"], skel.marker_pos.dtype),
+        prob["weights"],
+        coordinate_tasks=prob["coordinate_tasks"],
+        q0=prob["q0"],
+        lower=prob["lower"],
+        upper=prob["upper"],
+        locked=prob["locked"],
+        expand=prob["expand"],
+        **kwargs,
+    )
+
+
 def ik_problem(skel, info, trial, tasks, coordinate_table=None, *, rows=None):
     """Arrays of the OpenSim IK problem for a model, a marker trial and an IK task set.
 
@@ -266,7 +289,6 @@ def run_ik_setup(
     """
     import jax.numpy as jnp
 
-    from .inverse_kinematics import inverse_kinematics
     from .io.opensim import load_osim_with_info
     from .io.opensim_files import (
         Table,
@@ -312,23 +334,15 @@ def run_ik_setup(
     say(f"markers {marker_file.name}: {len(rows)} frames ({prob['time'][0]:g} to "
         f"{prob['time'][-1]:g} s), {int(in_use.sum())} tracked"
         + (f"; tasks without data: {unused}" if unused else ""))  # fmt: skip
-    dtype = skel.marker_pos.dtype
     t0 = time.perf_counter()
 
     def block_done(done, total):
         el = time.perf_counter() - t0
         say(f"solved {done}/{total} frames ({el:.1f} s, compilation included)")
 
-    res = inverse_kinematics(
+    res = solve_ik_problem(
         skel,
-        jnp.asarray(prob["targets"], dtype),
-        prob["weights"],
-        coordinate_tasks=prob["coordinate_tasks"],
-        q0=prob["q0"],
-        lower=prob["lower"],
-        upper=prob["upper"],
-        locked=prob["locked"],
-        expand=prob["expand"],
+        prob,
         tol=tol,
         max_iter=max_iter,
         chunk_size=chunk_size,
