@@ -1261,9 +1261,7 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     runs on the registered model. Returns ``(marker RMS before, after)`` [m].
     """
     from .cli_ik import ik_problem, solve_ik_problem
-    from .identification import losses as L
-    from .identification import params as PM
-    from .identification.fit import fit
+    from .identification.registration import register_markers
     from .inverse_kinematics import _as_mask
     from .io.opensim_files import Table, coordinates_to_degrees, read_table, read_trc, write_mot
     from .io.opensim_setup import read_ik_setup
@@ -1292,37 +1290,23 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     say(f"opensim: IK of {Path(trc).name} ({len(q)} frames): marker RMS {1e3 * rms0:.1f} mm")
     rms1 = rms0
     if oc["register_markers"]:
-        mk = np.array(prob["targets"][::stride])
-        mk[:, ~tracked] = np.nan
-        dt = float(np.mean(np.diff(prob["time"]))) * stride
-        batch = L.make_batch(
-            [{"time": dt * np.arange(len(mk)), "q": q[::stride], "markers": mk}],
-            base,
-            contact_bodies=(),
-            use_markers=True,
-            cache_motion=False,
-        )
-        names = [n for n, k in zip(base.marker_names, tracked, strict=True) if k]
-        pm = PM.param_map(
-            base,
-            masses=False,
-            com=False,
-            markers=names,
-            marker_sd=oc["marker_sd"],
-            ntrial=1,
-            trial_state=False,
-        )
         # the poses of the registration keep the IK's locked coordinates where they are
         locked = tuple(int(i) for i in np.nonzero(_as_mask(base, prob["locked"], "locked"))[0])
-        loss = L.Loss((L.MarkerError(1.0, 0.01, iterations=5, locked=locked), L.Prior(1.0)))
-        sol = fit(pm, loss, batch, skeleton=base, max_steps=15, tol=1e-9, throw=False,
-                  progress=False)  # fmt: skip
-        if sol.status == "diverged":
-            raise RuntimeError(f"opensim: marker registration diverged: {sol.message}")
+        skel_r, sol = register_markers(
+            base,
+            prob["targets"],
+            q,
+            tracked=tracked,
+            locked=locked,
+            rate=1.0 / float(np.mean(np.diff(prob["time"]))),
+            stride=stride,
+            marker_sd=oc["marker_sd"],
+        )
         moved = np.linalg.norm(np.asarray(sol.theta["body"]["marker"]) * 0.01, axis=1)
-        q, rms1 = solve(sol.skeleton)
+        q, rms1 = solve(skel_r)
         say(
-            f"opensim: {len(names)} markers registered on {len(mk)} frames (moved by a median "
+            f"opensim: {int(tracked.sum())} markers registered on "
+            f"{len(range(0, len(q), stride))} frames (moved by a median "
             f"{1e3 * np.median(moved):.0f} mm, at most {1e3 * moved.max():.0f} mm); IK marker "
             f"RMS {1e3 * rms0:.1f} -> {1e3 * rms1:.1f} mm ({time.time() - t0:.0f} s)"
         )

@@ -891,3 +891,39 @@ def test_refined_knots_follow_a_contact_transition():
 
     assert err(ref, fast) < 0.7 * err(uni, fast)
     assert err(ref, slow) <= err(uni, slow) * (1 + 1e-9)
+
+
+def test_register_markers_moves_misplaced_markers_back(mini):
+    from jaxbio.identification import register_markers
+
+    rng = np.random.default_rng(21)
+    _, q, _, _ = _random_state(mini, rng, 60)
+    meas = np.array(_markers(mini, jnp.asarray(q)))
+    meas[10:20, 3] = np.nan  # a gap
+    # the model to register: two markers 3 cm off their place on the segment
+    off = np.zeros_like(np.asarray(mini.marker_pos))
+    off[2] = [0.03, 0.0, -0.01]
+    off[7] = [0.0, 0.03, 0.0]
+    bad = eqx.tree_at(lambda s: s.marker_pos, mini, mini.marker_pos + off)
+    q0 = q + 0.01 * rng.standard_normal(q.shape) * (np.arange(mini.nq) >= 7)
+    reg, sol = register_markers(bad, meas, q0, rate=100.0, stride=5, marker_sd=0.05)
+    assert sol.status in ("converged", "max_steps")
+
+    # marker error at each frame's least-squares pose, every frame (not only the fitted ones)
+    w = jnp.asarray(np.isfinite(meas).all(-1), float)
+    y = jnp.asarray(np.nan_to_num(meas))
+
+    def rms(sk):
+        qh = jax.vmap(lambda m, ww, qq: ik.refine(sk, m, ww, qq, 10))(y, w, jnp.asarray(q0))
+        e = (_markers(sk, qh) - y) * w[..., None]
+        return float(jnp.sqrt(jnp.sum(e**2) / jnp.sum(w)))
+
+    assert rms(bad) > 5e-3
+    assert rms(reg) < 2e-4, rms(reg)
+    # the two misplaced markers moved back (to within the turn about their hinge that a
+    # constant coordinate offset absorbs: no motion trial can tell those apart)
+    for k in (2, 7):
+        err = np.linalg.norm(np.asarray(reg.marker_pos[k] - mini.marker_pos[k]))
+        assert err < 0.2 * np.linalg.norm(off[k]), (k, err)
+    with pytest.raises(ValueError, match="`markers` must have shape"):
+        register_markers(bad, meas[:, :3], q0)

@@ -31,6 +31,7 @@ from .losses import (
     with_motion,
 )
 from .params import ParamMap, TrialParams, param_map
+from .registration import register_markers
 from .uncertainty import Uncertainty, gauss_newton
 
 __all__ = [
@@ -61,6 +62,7 @@ __all__ = [
     "make_batch",
     "momentum_residual",
     "param_map",
+    "register_markers",
     "segment_com",
     "with_motion",
 ]
