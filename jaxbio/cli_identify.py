@@ -1290,6 +1290,11 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     say(f"opensim: IK of {Path(trc).name} ({len(q)} frames): marker RMS {1e3 * rms0:.1f} mm")
     rms1 = rms0
     if oc["register_markers"]:
+        if prob["expand"] is not None:
+            say(
+                "opensim: the model couples coordinates; the registration's poses do not hold "
+                "the couplings (the IK after it does)"
+            )
         # the poses of the registration keep the IK's locked coordinates where they are
         locked = tuple(int(i) for i in np.nonzero(_as_mask(base, prob["locked"], "locked"))[0])
         skel_r, sol = register_markers(
