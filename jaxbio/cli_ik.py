@@ -545,7 +545,6 @@ def run_scale_setup(
 
     import jax.numpy as jnp
 
-    from .inverse_kinematics import inverse_kinematics
     from .io.opensim import osim_to_world
     from .io.opensim_files import Table, coordinates_to_degrees, read_table, read_trc, write_mot
     from .io.opensim_setup import read_scale_setup
@@ -643,19 +642,7 @@ def run_scale_setup(
                for t in placer.tasks):  # fmt: skip
             ctable = read_table(_need_file(placer.coordinate_file, "MarkerPlacer coordinate_file"))
         prob = ik_problem(skel, info, one, placer.tasks, ctable)
-        res = inverse_kinematics(
-            skel,
-            jnp.asarray(prob["targets"], skel.marker_pos.dtype),
-            prob["weights"],
-            coordinate_tasks=prob["coordinate_tasks"],
-            q0=prob["q0"],
-            lower=prob["lower"],
-            upper=prob["upper"],
-            locked=prob["locked"],
-            expand=prob["expand"],
-            tol=tol,
-            first_iter=400,
-        )
+        res = solve_ik_problem(skel, prob, tol=tol, first_iter=400)
         q_static = np.asarray(res.q[0])
         rms_before = float(res.marker_rms[0])
         entries = osim_marker_entries(doc)
