@@ -58,6 +58,12 @@ def main(argv=None) -> int:
     extra = ['opensim.ik_setup=""'] if args.opensim_ik else []
     for part, sets in (("A_segments", ["identify.estimate_ml=false"]), ("B_ml_force", [])):
         cfg = cli_identify.load_config(args.config, sets + extra)
+        if part == "B_ml_force" and cfg["opensim"]["ik_setup"]:
+            # part A's coordinates (registration and IK once): the same file part B would write
+            ik = (Path(f"{args.out}_A_segments") / "ik.mot").resolve()
+            cfg = cli_identify.load_config(
+                args.config, [*sets, 'opensim.ik_setup=""', f"opensim.coordinates={str(ik)!r}"]
+            )
         out = Path(f"{args.out}_{part}")
         with atomic_output_dir(out, overwrite=True) as tmp:
             results[part] = cli_identify.run(cfg, tmp, base_dir=base_dir, say=say)

@@ -1260,10 +1260,10 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     the per-frame poses, as OpenSim's marker placement does on a static trial; the IK then
     runs on the registered model. Returns ``(marker RMS before, after)`` [m].
     """
-    from .cli_ik import ik_problem, solve_ik_problem
+    from .cli_ik import coordinate_table, ik_problem, solve_ik_problem, write_coordinates
     from .identification.registration import register_markers
     from .inverse_kinematics import _as_mask
-    from .io.opensim_files import Table, coordinates_to_degrees, read_table, read_trc, write_mot
+    from .io.opensim_files import read_trc
     from .io.opensim_setup import read_ik_setup
 
     setup = (base_dir / oc["ik_setup"]).resolve()
@@ -1274,9 +1274,7 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
     if trc is None or not Path(trc).is_file():
         raise FileNotFoundError(f"opensim: marker file not found: '{trc}'")
     trial = read_trc(trc)
-    ctable = None
-    if any(t.kind == "coordinate" and t.apply and t.value_type == "from_file" for t in st.tasks):
-        ctable = read_table(st.coordinate_file)
+    ctable = coordinate_table(st.tasks, st.coordinate_file)
     prob = ik_problem(base, info, trial, st.tasks, ctable, rows=np.arange(len(trial.time)))
     tracked = np.asarray(prob["weights"]) > 0
 
@@ -1315,11 +1313,7 @@ def ik_from_markers(base, info, oc, base_dir: Path, out_mot: Path, say, stride: 
             f"{1e3 * np.median(moved):.0f} mm, at most {1e3 * moved.max():.0f} mm); IK marker "
             f"RMS {1e3 * rms0:.1f} -> {1e3 * rms1:.1f} mm ({time.time() - t0:.0f} s)"
         )
-    order = list(info.osim_order)
-    labels = tuple(info.coordinate_names[i] for i in order)
-    kinds = {c.name: c.motion_type for c in info.coordinates}
-    table = coordinates_to_degrees(Table(labels=labels, data=q[:, order], time=prob["time"]), kinds)
-    write_mot(out_mot, table.time, table.labels, table.data, in_degrees=True)
+    write_coordinates(out_mot, info, prob["time"], q)
     return rms0, rms1
 
 
@@ -1559,9 +1553,9 @@ def _error_stats(est, ref, reference: str) -> dict:
 
 def _pooled_ml(rows, pooled) -> dict:
     """The ML-force error over the frames of all trials together (one RMS, one peak)."""
-    est = np.concatenate(pooled["est"])
+    est, ref = np.concatenate(pooled["est"]), np.concatenate(pooled["ref"])
     out = {"frames": int(est.size)}
-    out.update(_error_stats(est, np.concatenate(pooled["ref"]), rows[0]["reference"]))
+    out.update(_error_stats(est, ref, rows[0]["reference"]))
     if pooled["inside"]:
         inside = np.concatenate(pooled["inside"])
         out["within_2se"] = float(np.mean(inside)) if inside.size else None
@@ -1569,7 +1563,6 @@ def _pooled_ml(rows, pooled) -> dict:
         ref2 = np.concatenate([r for _, r in pooled["ref2"]])
         out["also"] = _error_stats(est, ref2, pooled["ref2"][0][0])
     # the same error of two readings without identification, for scale
-    ref = np.concatenate(pooled["ref"])
     out["baselines"] = {
         "zero_N": _rms(ref),
         "kinematic_com_N": _rms(np.concatenate(pooled["kinematic"]) - ref),

@@ -114,6 +114,35 @@ def _frame_range(times: np.ndarray, time_range) -> np.ndarray:
     return np.arange(i0, i1 + 1)
 
 
+def coordinate_table(tasks, path, what: str = "coordinate_file"):
+    """The coordinates that ``from_file`` coordinate tasks track (a ``Table``), or None.
+
+    Raises:
+        FileNotFoundError: such a task exists and ``path`` (named ``what``) does not.
+    """
+    from .io.opensim_files import read_table
+
+    if not any(t.kind == "coordinate" and t.apply and t.value_type == "from_file" for t in tasks):
+        return None
+    return read_table(_need_file(path, what))
+
+
+def write_coordinates(path, info, time_, q, name: str = "Coordinates") -> Path:
+    """Write ``q`` (nframe, nq; jaxbio order, radians) as OpenSim writes an IK ``.mot``.
+
+    Columns in the model's coordinate order, rotational ones in degrees (``inDegrees=yes``).
+    """
+    from .io.opensim_files import Table, coordinates_to_degrees, write_mot
+
+    order = list(info.osim_order)
+    labels = tuple(info.coordinate_names[i] for i in order)
+    kinds = {c.name: c.motion_type for c in info.coordinates}
+    table = coordinates_to_degrees(
+        Table(labels=labels, data=np.asarray(q)[:, order], time=np.asarray(time_)), kinds
+    )
+    return write_mot(path, table.time, table.labels, table.data, in_degrees=True, name=name)
+
+
 def solve_ik_problem(skel, prob: dict, **kwargs):
     """:func:`jaxbio.inverse_kinematics` on the arrays of :func:`ik_problem`.
 
@@ -293,9 +322,7 @@ def run_ik_setup(
     from .io.opensim_files import (
         Table,
         coordinates_to_degrees,
-        read_table,
         read_trc,
-        write_mot,
         write_sto,
     )
     from .io.opensim_setup import read_ik_setup
@@ -322,12 +349,7 @@ def run_ik_setup(
         )
     trial = read_trc(marker_file)
     rows = _frame_range(np.asarray(trial.time), st.time_range)
-    ctable = None
-    needs_file = any(
-        t.kind == "coordinate" and t.apply and t.value_type == "from_file" for t in st.tasks
-    )
-    if needs_file:
-        ctable = read_table(_need_file(st.coordinate_file, "coordinate_file"))
+    ctable = coordinate_table(st.tasks, st.coordinate_file)
     prob = ik_problem(skel, info, trial, st.tasks, ctable, rows=rows)
     in_use = prob["in_use"]
     unused = [n for n in st.marker_weights if n not in trial.marker_names]
@@ -395,12 +417,8 @@ def run_ik_setup(
     order = list(info.osim_order)
     labels = tuple(info.coordinate_names[i] for i in order)
     if out_file is not None:
-        kinds = {c.name: c.motion_type for c in info.coordinates}
-        table = coordinates_to_degrees(
-            Table(labels=labels, data=q[:, order], time=prob["time"]), kinds
-        )
         out_file.parent.mkdir(parents=True, exist_ok=True)
-        write_mot(out_file, table.time, table.labels, table.data, in_degrees=True)
+        write_coordinates(out_file, info, prob["time"], q)
         result.files.append(out_file)
         say(f"wrote {out_file}")
 
@@ -546,7 +564,7 @@ def run_scale_setup(
     import jax.numpy as jnp
 
     from .io.opensim import osim_to_world
-    from .io.opensim_files import Table, coordinates_to_degrees, read_table, read_trc, write_mot
+    from .io.opensim_files import read_trc
     from .io.opensim_setup import read_scale_setup
     from .scaling import (
         apply_marker_set,
@@ -637,10 +655,9 @@ def run_scale_setup(
             markers=np.asarray(static.markers)[i0 : i0 + 1],
             rate=static.rate,
         )
-        ctable = None
-        if any(t.kind == "coordinate" and t.apply and t.value_type == "from_file"
-               for t in placer.tasks):  # fmt: skip
-            ctable = read_table(_need_file(placer.coordinate_file, "MarkerPlacer coordinate_file"))
+        ctable = coordinate_table(
+            placer.tasks, placer.coordinate_file, "MarkerPlacer coordinate_file"
+        )
         prob = ik_problem(skel, info, one, placer.tasks, ctable)
         res = solve_ik_problem(skel, prob, tol=tol, first_iter=400)
         q_static = np.asarray(res.q[0])
@@ -679,22 +696,7 @@ def run_scale_setup(
             files.append(write_osim(_marker_set_document(doc), mk_out))
         mot_out = _redirect(placer.output_motion_file, out_dir)
         if mot_out is not None:
-            order = list(info.osim_order)
-            kinds = {c.name: c.motion_type for c in info.coordinates}
-            labels = tuple(info.coordinate_names[i] for i in order)
-            table = coordinates_to_degrees(
-                Table(labels=labels, data=q_static[None, order], time=one.time), kinds
-            )
-            files.append(
-                write_mot(
-                    mot_out,
-                    table.time,
-                    table.labels,
-                    table.data,
-                    in_degrees=True,
-                    name="static pose",
-                )  # fmt: skip
-            )
+            files.append(write_coordinates(mot_out, info, one.time, q_static[None], "static pose"))
     for f in files:
         say(f"wrote {f}")
     final_markers = {n: (e["frame"], e["location"]) for n, e in osim_marker_entries(doc).items()}
