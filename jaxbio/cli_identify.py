@@ -1087,12 +1087,9 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
                 jnp.asarray(np.asarray(base.com) + shift, base.dtype),
             ),
         )
-        if truth.axis:
-            skel = eqx.tree_at(
-                lambda s: tuple(s.joints[j].axis for j in truth.axis),
-                skel,
-                tuple(truth.skeleton.joints[j].axis for j in truth.axis),
-            )
+        from .identification.params import with_hinge_axes
+
+        skel = with_hinge_axes(skel, truth.axis)
         say("kinematics: the generator's coordinates with the true joint centres (check mode)")
     if cfg["synthetic"]["enabled"]:
         trials = prepare_kinematics(cfg, skel, trials, say, q_init)

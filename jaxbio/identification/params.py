@@ -322,13 +322,7 @@ class ParamMap(eqx.Module):
         )
         if self.axis_joints:
             a = self.joint_axes(theta, base_skel)
-            out = eqx.tree_at(
-                lambda s: tuple(s.joints[j].axis for j in self.axis_joints),
-                out,
-                tuple(
-                    a[k].astype(out.joints[j].axis.dtype) for k, j in enumerate(self.axis_joints)
-                ),
-            )
+            out = with_hinge_axes(out, dict(zip(self.axis_joints, a, strict=True)))
         return out
 
     def trial_params(self, theta: dict) -> TrialParams:
@@ -554,7 +548,7 @@ def param_map(
     axes = tuple(sorted({"xyz".index(c) for c in com_axes}))
     ib = cb if inertia == "cholesky" else ()
     jb = _resolve(skel, joint_centres, "joint_centres", exclude_root=True)
-    aj = _single_hinges(skel, joint_axes)
+    aj = single_hinge_joints(skel, joint_axes)
     if markers is True:
         mk = tuple(range(len(skel.marker_names)))
     elif not markers:
@@ -597,7 +591,7 @@ def param_map(
         axis_joints=aj,
         joint_names=tuple(j.name for j in skel.joints),
         axis_basis=jnp.asarray(
-            np.stack([_normal_pair(np.asarray(skel.joints[j].axis, float)) for j in aj])
+            np.stack([normal_pair(np.asarray(skel.joints[j].axis, float)) for j in aj])
             if aj
             else np.zeros((0, 2, 3)),
             dt,
@@ -606,7 +600,18 @@ def param_map(
     )
 
 
-def _normal_pair(a) -> np.ndarray:
+def with_hinge_axes(skel: Skeleton, axes: dict) -> Skeleton:
+    """``skel`` with the axes of hinges ``{joint index: axis}`` replaced (in its dtype)."""
+    if not axes:
+        return skel
+    return eqx.tree_at(
+        lambda s: tuple(s.joints[j].axis for j in axes),
+        skel,
+        tuple(jnp.asarray(v, skel.joints[j].axis.dtype) for j, v in axes.items()),
+    )
+
+
+def normal_pair(a) -> np.ndarray:
     """Two orthonormal vectors normal to ``a`` (2, 3)."""
     a = a / np.linalg.norm(a)
     ref = np.eye(3)[int(np.argmin(np.abs(a)))]
@@ -615,7 +620,7 @@ def _normal_pair(a) -> np.ndarray:
     return np.stack([e1, np.cross(a, e1)])
 
 
-def _single_hinges(skel: Skeleton, which) -> tuple[int, ...]:
+def single_hinge_joints(skel: Skeleton, which) -> tuple[int, ...]:
     """Joint indices of the hinges that are their body's only joint, for ``which`` bodies."""
     if which is False or which is None:
         return ()

@@ -38,6 +38,7 @@ from ..kinematics import center_of_mass, marker_positions
 from ..skeleton import Skeleton
 from .fit import jit as _jit
 from .losses import body_motion, momentum_residual
+from .params import normal_pair, single_hinge_joints, with_hinge_axes
 
 
 def _fast_jit(fun, static_argnums=()):
@@ -174,21 +175,15 @@ def perturb(
     )
     axes = {}
     if axis_deg > 0:
-        from .params import _normal_pair, _single_hinges
-
         r = rng if axis_rng is None else axis_rng
-        for j in _single_hinges(skel, True):
+        for j in single_hinge_joints(skel, True):
             a0 = np.asarray(skel.joints[j].axis, float)
             a0 = a0 / np.linalg.norm(a0)
-            e = _normal_pair(a0)
+            e = normal_pair(a0)
             phi = r.uniform(0, 2 * np.pi)
             ang = np.radians(r.uniform(0.5 * axis_deg, axis_deg))
             axes[j] = np.cos(ang) * a0 + np.sin(ang) * (np.cos(phi) * e[0] + np.sin(phi) * e[1])
-        truth = eqx.tree_at(
-            lambda s: tuple(s.joints[j].axis for j in axes),
-            truth,
-            tuple(jnp.asarray(v, truth.joints[j].axis.dtype) for j, v in axes.items()),
-        )
+    truth = with_hinge_axes(truth, axes)
     return Truth(truth, m, com_ref, d, axes)
 
 
