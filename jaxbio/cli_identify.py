@@ -289,6 +289,20 @@ SCHEMA = Table(
                 "ml_refine": _opt(
                     bool, True, "re-estimate the ML force by GLS with the segments fixed"
                 ),
+                "ml_ar_window": _opt(
+                    float,
+                    0.04,
+                    "prewhiten the GLS re-estimate by AR(p) models of the first fit's "
+                    "residuals, p = this window x the frame rate (at most 32 lags) [s]; "
+                    "0: AR(1)",
+                    minimum=0.0,
+                ),
+                "ml_smooth_evidence": _opt(
+                    bool,
+                    True,
+                    "after the GLS, scale each trial's ML-force smoothing by maximum "
+                    "marginal likelihood (evidence) and solve again",
+                ),
                 "transition_mask": _opt(
                     float,
                     0.05,
@@ -909,9 +923,15 @@ def identify_segments(cfg, skel, trials, say, progress=True):
 def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
     """Re-estimate the per-trial parameters (ML force, initial CoM state), segments fixed.
 
-    Generalised least squares: each data term is prewhitened with its AR(1) coefficient (the
-    segment parameters cannot absorb systematic high-frequency errors here, while the force
-    estimate gains the high-frequency information the weighting keeps).
+    Generalised least squares: each data term is prewhitened by an AR(p) model of the first
+    fit's residuals, per residual column (``identify.ml_ar_window`` x the first trial's frame
+    rate lags; AR(1) with a window of 0). The segment parameters cannot absorb systematic
+    errors here. The root residuals of filtered, twice-differentiated kinematics carry most
+    of their noise just below the low-pass cutoff; an AR(1) model, fitted to their strong
+    lag-1 correlation, would weight exactly that band the most. With
+    ``identify.ml_smooth_evidence``, each trial's spline smoothing is then scaled by maximum
+    marginal likelihood (:func:`~jaxbio.identification.evidence.smoothing_evidence`) and the
+    GLS solved again; the scales are reported as ``term_scale.smoothness.evidence_scale``.
     """
     import equinox as eqx
 
@@ -924,22 +944,33 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
     pm_b = PM.param_map(
         skel, masses=False, com=False, ntrial=pm.ntrial, ncontact=pm.ncontact, nbasis=pm.nbasis
     )
+    window = cfg["identify"]["ml_ar_window"]
+    dt = float(np.asarray(batch.dt).reshape(-1)[0])
+    order = 0
+    if window > 0:
+        lags = min(len(c["acf"][0]) - 1 for c in ts.values() if c.get("acf"))
+        order = int(min(max(1, round(window / dt)), lags))
+        say(f"ML force (GLS): AR({order}) prewhitening ({order * dt:.3f} s of lags)")
+
+    def whitening(c):
+        if order:
+            return L.ar_whitening(np.asarray(c["acf"]), order)
+        return float(np.clip(c["rho"], 0.0, 0.999))
+
     terms = []
     for t in loss.terms:
         c = ts.get(t.name)
         if isinstance(t, L.CoMTrajectory) and c:
             f = math.sqrt(max(c["variance"], 1e-12))
-            rho = float(np.clip(c["rho"], 0.0, 0.999))
-            terms.append(L.CoMTrajectory(t.weight, t.sigma * f, t.axes, t.integrator, rho))
+            terms.append(L.CoMTrajectory(t.weight, t.sigma * f, t.axes, t.integrator, whitening(c)))
         elif isinstance(t, L.RootResidual) and c:
             f = math.sqrt(max(c["variance"], 1e-12))
-            rho = float(np.clip(c["rho"], 0.0, 0.999))
             terms.append(
                 L.RootResidual(
                     t.weight,
                     t.sigma_force * f,
                     t.sigma_moment * f,
-                    rho=rho,
+                    rho=whitening(c),
                     components=t.components,
                 )
             )
@@ -965,6 +996,40 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
     )
     if sol_b.status == "diverged":
         return sol
+    scales = None
+    if cfg["identify"]["ml_smooth_evidence"]:
+        from .identification.evidence import smoothing_evidence
+
+        grid, ev = smoothing_evidence(pm_b, loss_b, batch, sol_b.theta, skeleton=skel)
+        best = grid[np.argmax(ev, axis=1)]
+        scales = [float(x) for x in best]
+        say(
+            "ML force: smoothing scaled by evidence per trial: "
+            + ", ".join(f"{x:.3g}" for x in best)
+        )
+        batch_e = eqx.tree_at(
+            lambda b: b.smooth_scale,
+            batch,
+            np.asarray(best, np.asarray(batch.dt).dtype),
+            is_leaf=lambda x: x is None,
+        )
+        sol_e = fit(
+            pm_b,
+            loss_b,
+            batch_e,
+            opt,
+            skeleton=skel,
+            theta0=sol_b.theta,
+            max_steps=cfg["optimiser"]["steps"],
+            tol=cfg["optimiser"]["tol"],
+            progress=progress,
+            throw=False,
+        )
+        say(f"ML force (evidence smoothing): {sol_e.status} after {sol_e.steps} steps")
+        if sol_e.status != "diverged":
+            sol_b = sol_e
+        else:
+            scales = None
     merged = {"body": sol.theta["body"], "trial": sol_b.theta["trial"]}
     unc = sol.uncertainty
     if sol_b.uncertainty is not None:
@@ -974,6 +1039,9 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
             ml_total_se=sol_b.uncertainty.ml_total_se,
             trial_cov=sol_b.uncertainty.trial_cov,
         )
+    if scales is not None:
+        ts_out = {**unc.term_scale, "smoothness": {"evidence_scale": scales}}
+        unc = dataclasses.replace(unc, term_scale=ts_out)
     return eqx.tree_at(
         lambda s: (s.theta, s.trial_params, s.uncertainty),
         sol,

@@ -187,6 +187,54 @@ def test_numerov_fourth_order():
     assert errs[0] / errs[1] > 12  # ~16 for fourth order
 
 
+def _ar2_acf(a1, a2, n):
+    acf = [1.0, a1 / (1 - a2)]
+    while len(acf) < n:
+        acf.append(a1 * acf[-1] + a2 * acf[-2])
+    return np.array(acf)
+
+
+def test_ar_prewhitening_is_the_cholesky_whitening_of_the_process():
+    # the AR(p) whitener applied to every unit vector gives M with M C M^T = I for the
+    # Toeplitz covariance C of a stationary AR(2) process (startup frames included)
+    a1, a2, T = 1.2, -0.5, 30
+    acf = _ar2_acf(a1, a2, T)
+    C = acf[np.abs(np.subtract.outer(np.arange(T), np.arange(T)))]
+    W = L.ar_whitening(np.stack([acf[:6], acf[:6]]), 3)
+    # predictor coefficients of order 3 are those of the process (the third is zero)
+    np.testing.assert_allclose(-W[0, 3, 1:] / W[0, 3, 0], [a1, a2, 0.0], atol=1e-12)
+    valid = jnp.ones(T)
+    M = np.stack(
+        [
+            np.asarray(L.prewhiten(jnp.asarray(np.stack([e, -e], 1)), W, valid))[:, 0]
+            for e in np.eye(T)
+        ],
+        1,
+    )
+    np.testing.assert_allclose(M @ C @ M.T, np.eye(T), atol=1e-12)
+    # AR(1) rows reproduce the scalar Cochrane-Orcutt path
+    r = jnp.asarray(np.random.default_rng(0).standard_normal((T, 3)))
+    W1 = L.ar_whitening(np.array([[1.0, 0.7]] * 3), 1)
+    np.testing.assert_allclose(L.prewhiten(r, W1, valid), L.prewhiten(r, 0.7, valid), atol=1e-14)
+    # a simulated AR(2) series: the whitener from its sample autocorrelation leaves white
+    # innovations of the series' variance
+    from jaxbio.identification.uncertainty import _acf
+
+    rng = np.random.default_rng(1)
+    x = np.zeros(20000)
+    for t in range(2, len(x)):
+        x[t] = a1 * x[t - 1] + a2 * x[t - 2] + rng.standard_normal()
+    rb = x[None, :, None]
+    ac = _acf(rb, np.ones((1, len(x))), max_lag=8)
+    e = np.asarray(L.prewhiten(jnp.asarray(x[:, None]), L.ar_whitening(ac, 4), jnp.ones(len(x))))
+    rho_e = np.sum(e[1:, 0] * e[:-1, 0]) / np.sum(e[:, 0] ** 2)
+    assert abs(rho_e) < 0.03 and abs(np.var(e) / np.var(x) - 1) < 0.05
+    with pytest.raises(ValueError, match="order"):
+        L.ar_whitening(acf[:3], 3)
+    with pytest.raises(ValueError, match="columns"):
+        L.prewhiten(r, W, valid)
+
+
 # ---- parameter map ------------------------------------------------------------------------
 @pytest.mark.parametrize("com_param", ["moment", "offset"])
 def test_param_map_identity_total_mass_and_truth_roundtrip(mini, com_param):
@@ -316,7 +364,9 @@ def grad_problem(mini):
     "term",
     [
         L.CoMTrajectory(1.0, 1e-2),
+        L.CoMTrajectory(1.0, 1e-2, rho=L.ar_whitening(np.tile(_ar2_acf(1.2, -0.5, 4), (3, 1)), 3)),
         L.RootResidual(1.0, 10.0, 2.0),
+        L.RootResidual(1.0, 10.0, 2.0, rho=L.ar_whitening(np.tile([1.0, 0.6, 0.3], (6, 1)), 2)),
         L.MarkerError(1.0, 1e-3, iterations=6),
         L.Smoothness(1.0, 5.0),
         L.Prior(1.0),
@@ -927,3 +977,58 @@ def test_register_markers_moves_misplaced_markers_back(mini):
         assert err < 0.2 * np.linalg.norm(off[k]), (k, err)
     with pytest.raises(ValueError, match="`markers` must have shape"):
         register_markers(bad, meas[:, :3], q0)
+
+
+def test_smoothing_evidence_is_the_restricted_likelihood(mini, recovery):
+    # with the segments fixed, the residuals are affine in the per-trial parameters: the
+    # evidence differences between smoothing scales equal those of the dense restricted
+    # (flat prior on the initial CoM state) Gaussian likelihood of the data rows
+    from jaxbio.identification.evidence import smoothing_evidence
+    from jaxbio.identification.fit import Problem, make_flat
+
+    _, trials = recovery
+    batch, _, th0 = _dyn_setup(mini, trials[:2])
+    pm = PM.param_map(mini, masses=False, com=False, ntrial=2, ncontact=2, nbasis=batch.nbasis)
+    th = pm.init(mini, th0["trial"]["com0"], th0["trial"]["vcom0"])
+    rng = np.random.default_rng(3)
+    th["trial"]["ml"] = jnp.asarray(rng.standard_normal(th["trial"]["ml"].shape))
+    W = L.ar_whitening(np.tile([1.0, 0.8, 0.5], (6, 1)), 2)
+    loss = L.Loss(
+        (
+            L.CoMTrajectory(1.0, 1e-3, rho=0.9),
+            L.RootResidual(1.0, 5.0, 1.0, rho=W),
+            L.Smoothness(1.0, 20.0),
+        )
+    )
+    scales = np.array([0.05, 1.0, 30.0])
+    _, ev = smoothing_evidence(pm, loss, batch, th, skeleton=mini, scales=scales)
+    flat = make_flat(th, 2)
+    g, t = flat.split(th)
+    rt, _, _, Jtt, _ = Problem(pm, loss, mini, batch, flat).jacobians(g, t)
+    rt, Jtt, t = np.asarray(rt), np.asarray(Jtt), np.asarray(t)
+    C, K = batch.ncontact, batch.nbasis
+    n_s = C * (K - 2) + C * K
+    for b in range(2):
+        c = rt[b] - Jtt[b] @ t[b]  # affine: r(theta) = c + J theta
+        nd = len(c) - n_s
+        Jd, y = Jtt[b][:nd], -c[:nd]
+        np.testing.assert_allclose(c[nd:], 0.0, atol=1e-9)  # the prior rows pass through 0
+        J2, JR = Jtt[b][nd : nd + C * (K - 2)], Jtt[b][nd + C * (K - 2) :]
+        pen = np.abs(np.vstack([J2, JR])).sum(0) > 0
+        X, Z = Jd[:, ~pen], Jd[:, pen]
+        dense = []
+        for lam in scales:
+            P = (lam * J2.T @ J2 + JR.T @ JR)[np.ix_(pen, pen)]
+            S = np.eye(nd) + Z @ np.linalg.solve(P, Z.T)
+            Si = np.linalg.inv(S)
+            XSX = X.T @ Si @ X
+            proj = Si - Si @ X @ np.linalg.solve(XSX, X.T @ Si)
+            dense.append(
+                -0.5 * y @ proj @ y
+                - 0.5 * np.linalg.slogdet(S)[1]
+                - 0.5 * np.linalg.slogdet(XSX)[1]
+            )
+        dense = np.array(dense)
+        np.testing.assert_allclose(ev[b] - ev[b, 1], dense - dense[1], rtol=1e-7, atol=1e-6)
+    with pytest.raises(ValueError, match="Smoothness"):
+        smoothing_evidence(pm, L.Loss((L.CoMTrajectory(1.0, 1e-3),)), batch, th, skeleton=mini)

@@ -99,6 +99,8 @@ class TrialBatch(eqx.Module):
             transitions, or None (1).
         ml_scale: per-frame multiplier of each contact's medial-lateral spline (B, T, C), or
             None (the 0/1 ``contact`` flag). See ``ml_shape`` of :func:`make_batch`.
+        smooth_scale: per-trial multiplier of the :class:`Smoothness` term's second-difference
+            penalty (B,), or None (1).
     """
 
     dt: Float[Array, " B"]
@@ -119,6 +121,7 @@ class TrialBatch(eqx.Module):
     motion: BodyMotion | None = None
     root_weight: Float[Array, "B T"] | None = None
     ml_scale: Float[Array, "B T C"] | None = None
+    smooth_scale: Float[Array, " B"] | None = None
 
     @property
     def ml_weight(self) -> Float[Array, "... T C"]:
@@ -488,21 +491,81 @@ def force_com(skel: Skeleton, batch_k: TrialBatch, tp: TrialParams, integrator="
 
 
 def prewhiten(r, rho, valid):
-    """AR(1) prewhitening along time of residuals r (T, k) (Cochrane-Orcutt).
+    """Prewhitening along time of residuals r (T, k) by an AR(1) or AR(p) model.
 
-    ``e[0] = r[0]``, ``e[t] = (r[t] - rho r[t-1]) / sqrt(1 - rho^2)``: for residuals that follow
-    an AR(1) process with coefficient ``rho`` and variance ``s^2``, ``e`` is white with the
-    same variance, so a least-squares fit on ``e`` is the generalised least-squares estimate
+    AR(1) (Cochrane-Orcutt), ``rho`` a scalar: ``e[0] = r[0]``,
+    ``e[t] = (r[t] - rho r[t-1]) / sqrt(1 - rho^2)``: for residuals that follow an AR(1)
+    process with coefficient ``rho`` and variance ``s^2``, ``e`` is white with the same
+    variance, so a least-squares fit on ``e`` is the generalised least-squares estimate
     (correlated errors, such as double-integrated force noise in CoM trajectories or filtered
-    acceleration noise, are not counted as independent samples). Padded frames stay zero.
+    acceleration noise, are not counted as independent samples).
+
+    AR(p), ``rho`` the whitening rows ``W`` (k, p+1, p+1) of :func:`ar_whitening`, one set
+    per column of ``r``: ``e[t] = sum_j W[min(t, p), j] r[t-j]``, the innovations of the
+    order-``min(t, p)`` predictor scaled to the residuals' variance (the exact Cholesky
+    whitening of a stationary AR(p) process). Padded frames stay zero.
     """
     if isinstance(rho, int | float) and rho == 0:
         return r
+    if getattr(rho, "ndim", 0) == 3:
+        W = jnp.asarray(rho, r.dtype)
+        p = W.shape[-1] - 1
+        T = r.shape[0]
+        if W.shape[0] != r.shape[1]:
+            raise ValueError(
+                f"prewhiten: `rho` has whitening rows for {W.shape[0]} columns, the residuals "
+                f"have {r.shape[1]}"
+            )
+        lagged = jnp.stack(
+            [jnp.concatenate([jnp.zeros_like(r[:j]), r[: T - j]]) for j in range(p + 1)]
+        )  # (p+1, T, k)
+        rows = W[:, jnp.minimum(jnp.arange(T), p), :]  # (k, T, p+1)
+        e = jnp.einsum("ktj,jtk->tk", rows, lagged)
+        return e * valid[:, None]
     rho = jnp.asarray(rho, r.dtype)
     prev = jnp.concatenate([jnp.zeros_like(r[:1]), r[:-1]])
     e = (r - rho * prev) / jnp.sqrt(1 - rho * rho)
     e = e.at[0].set(r[0])
     return e * valid[:, None]
+
+
+def ar_whitening(acf, order: int) -> np.ndarray:
+    """Whitening rows of AR(``order``) models from autocorrelations (Levinson-Durbin).
+
+    Args:
+        acf: autocorrelations at lags ``0..L`` (L >= order), ``(L+1,)`` or one row per
+            residual column ``(k, L+1)``; ``acf[..., 0]`` is normalised to 1.
+        order: AR order ``p``.
+
+    Returns:
+        ``W`` (k, p+1, p+1): row ``m`` holds ``[1, -phi_m1, ..., -phi_mm, 0...] / sqrt(v_m)``,
+        the order-``m`` one-step predictor and its relative innovation variance ``v_m``, for
+        :func:`prewhiten`. Reflection coefficients are clipped to |k| <= 0.999, so a sample
+        autocorrelation that is not positive definite still gives a stable whitener.
+    """
+    a = np.atleast_2d(np.asarray(acf, float))
+    if order < 1 or a.shape[1] <= order:
+        raise ValueError(
+            f"ar_whitening: `order` must be 1..{a.shape[1] - 1} for {a.shape[1]} "
+            f"autocorrelation lags, got {order}"
+        )
+    if not np.all(np.isfinite(a)) or np.any(a[:, 0] <= 0):
+        raise ValueError("ar_whitening: `acf` must be finite with a positive lag-0 value")
+    a = a / a[:, :1]
+    W = np.zeros((a.shape[0], order + 1, order + 1))
+    for c, rc in enumerate(a):
+        W[c, 0, 0] = 1.0
+        phi = np.zeros(0)
+        v = 1.0
+        for m in range(1, order + 1):
+            k = (rc[m] - phi @ rc[m - 1 : 0 : -1]) / v
+            k = float(np.clip(k, -0.999, 0.999))
+            phi = np.concatenate([phi - k * phi[::-1], [k]])
+            v *= 1.0 - k * k
+            W[c, m, 0] = 1.0
+            W[c, m, 1 : m + 1] = -phi
+            W[c, m] /= np.sqrt(v)
+    return W
 
 
 class TrialContext(eqx.Module):
@@ -536,15 +599,15 @@ class CoMTrajectory(AbstractTerm):
         sigma: nominal SD per world axis [m], scalar or (3,).
         axes: world axes compared.
         integrator: ``"numerov"`` or ``"trapezoid"``.
-        rho: AR(1) coefficient for prewhitening along time (0: none), see
-            :func:`prewhiten`.
+        rho: AR(1) coefficient for prewhitening along time (0: none), or AR(p) whitening
+            rows (one set per axis), see :func:`prewhiten`.
     """
 
     weight: float = 1.0
     sigma: float | tuple = 1e-3
     axes: tuple[int, ...] = eqx.field(static=True, default=(0, 1, 2))
     integrator: str = eqx.field(static=True, default="numerov")
-    rho: float = 0.0
+    rho: float | np.ndarray = 0.0
     name: ClassVar[str] = "com_trajectory"
 
     def residuals(self, ctx: TrialContext):
@@ -566,8 +629,8 @@ class RootResidual(AbstractTerm):
         sigma_force: nominal SD of the force residual [N].
         sigma_moment: nominal SD of the moment residual [N m].
         ref_body: the floating base (moment reference).
-        rho: AR(1) coefficient for prewhitening along time (0: none), see
-            :func:`prewhiten`.
+        rho: AR(1) coefficient for prewhitening along time (0: none), or AR(p) whitening
+            rows (one set per component), see :func:`prewhiten`.
         components: which of the six residuals (force x y z, moment x y z) are used.
     """
 
@@ -575,7 +638,7 @@ class RootResidual(AbstractTerm):
     sigma_force: float = 10.0
     sigma_moment: float = 2.0
     ref_body: int = eqx.field(static=True, default=0)
-    rho: float = 0.0
+    rho: float | np.ndarray = 0.0
     components: tuple[int, ...] = eqx.field(static=True, default=(0, 1, 2, 3, 4, 5))
     name: ClassVar[str] = "root_residual"
 
@@ -631,7 +694,8 @@ class Smoothness(AbstractTerm):
     """Smoothness of the medial-lateral force splines.
 
     Second differences of the coefficients / ``sigma`` [N], plus a weak ridge (coefficients /
-    ``ridge`` [N]) that keeps unsupported basis functions at zero.
+    ``ridge`` [N]) that keeps unsupported basis functions at zero. A trial's
+    ``batch.smooth_scale`` multiplies its second-difference penalty (not the ridge).
     """
 
     weight: float = 1.0
@@ -645,6 +709,8 @@ class Smoothness(AbstractTerm):
         if c.shape[-1] < 3:
             return jnp.zeros((0, 1), c.dtype)
         d2 = (c[:, 2:] - 2 * c[:, 1:-1] + c[:, :-2]) / self.sigma
+        if ctx.batch.smooth_scale is not None:
+            d2 = d2 * jnp.sqrt(ctx.batch.smooth_scale)
         rid = c / self.ridge
         return jnp.sqrt(self.weight) * jnp.concatenate([d2.ravel(), rid.ravel()])[:, None]
 

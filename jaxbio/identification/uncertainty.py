@@ -46,7 +46,9 @@ class Uncertainty:
         prior_sd: prior SD of each quantity (inf without prior).
         flags: human-readable warnings about quantities the data do not excite.
         flagged: names of the flagged quantities.
-        term_scale: per loss term, ``{"variance": s^2, "tau": tau, "n": rows}``.
+        term_scale: per loss term, ``{"variance": s^2, "tau": tau, "rho": lag-1
+            autocorrelation, "n": rows, "acf": autocorrelations per residual column
+            (k, L+1)}``.
         whitened_eig: eigenvalues of the prior-whitened posterior covariance (ascending).
         trial_cov: per-trial covariance of the per-trial parameters (B, n_t, n_t).
         ml_se: SE of the estimated medial-lateral force of each contact (B, T, C) [N], or None.
@@ -97,6 +99,26 @@ def _ar1_tau(r, valid):
     tau = (1 + rho) / (1 - rho)
     T = max(int(valid.sum(axis=1).max()), 1)
     return float(np.clip(tau, 1.0, max(T / 5.0, 1.0))), rho
+
+
+def _acf(r, valid, max_lag: int = 32):
+    """Autocorrelations (k, L+1) of residuals r (B, T, k) along T, per column, pooled over B.
+
+    The biased estimator (sums over all valid frames divided by the lag-0 sum), so that every
+    column's sequence is positive semi-definite; ``L = min(max_lag, T // 5)``.
+    """
+    r = r * valid[..., None]
+    T = r.shape[1]
+    L = int(max(1, min(max_lag, T // 5)))
+    den = np.sum(r * r, axis=(0, 1))
+    out = np.zeros((r.shape[2], L + 1))
+    for j in range(L + 1):
+        out[:, j] = np.sum(r[:, j:] * r[:, : T - j], axis=(0, 1))
+    good = den > 0
+    out[good] /= den[good][:, None]
+    out[~good] = 0.0
+    out[~good, 0] = 1.0
+    return out
 
 
 def gauss_newton(
@@ -165,7 +187,13 @@ def gauss_newton(
             var = float(np.sum(rb * rb) / max(nrow, 1.0))
             tau, rho = _ar1_tau(rb, valid)
             c = var * tau if scale else 1.0
-            term_scale[name] = {"variance": var, "tau": tau, "rho": rho, "n": int(nrow)}
+            term_scale[name] = {
+                "variance": var,
+                "tau": tau,
+                "rho": rho,
+                "n": int(nrow),
+                "acf": _acf(rb, valid).tolist(),
+            }
             c_row[a : a + n] = c
         a += n
     # dense assembly of H and of the scaled "meat"
