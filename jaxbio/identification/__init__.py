@@ -9,6 +9,7 @@ uncertainty.
 """
 
 from . import ik
+from .evidence import smoothing_evidence
 from .fit import RESULTS, AdamLBFGS, LevenbergMarquardt, Solution, fit
 from .losses import (
     AbstractTerm,
@@ -20,6 +21,7 @@ from .losses import (
     RootResidual,
     Smoothness,
     TrialBatch,
+    ar_whitening,
     body_motion,
     bspline_basis,
     default_loss,
@@ -27,6 +29,7 @@ from .losses import (
     integrate_com,
     make_batch,
     momentum_residual,
+    prewhiten,
     segment_com,
     with_motion,
 )
@@ -51,6 +54,7 @@ __all__ = [
     "TrialBatch",
     "TrialParams",
     "Uncertainty",
+    "ar_whitening",
     "body_motion",
     "bspline_basis",
     "default_loss",
@@ -62,7 +66,9 @@ __all__ = [
     "make_batch",
     "momentum_residual",
     "param_map",
+    "prewhiten",
     "register_markers",
     "segment_com",
+    "smoothing_evidence",
     "with_motion",
 ]
