@@ -261,7 +261,7 @@ SCHEMA = Table(
                 ),
                 "knot_refine": _opt(
                     float,
-                    0.0,
+                    0.2,
                     "halve the ML spline's knot spacing within this many seconds of a contact "
                     "change (touchdown, take-off) [s]; 0: uniform knots",
                     minimum=0.0,

@@ -516,11 +516,17 @@ def prewhiten(r, rho, valid):
                 f"prewhiten: `rho` has whitening rows for {W.shape[0]} columns, the residuals "
                 f"have {r.shape[1]}"
             )
-        lagged = jnp.stack(
-            [jnp.concatenate([jnp.zeros_like(r[:j]), r[: T - j]]) for j in range(p + 1)]
-        )  # (p+1, T, k)
-        rows = W[:, jnp.minimum(jnp.arange(T), p), :]  # (k, T, p+1)
-        e = jnp.einsum("ktj,jtk->tk", rows, lagged)
+        # frames t >= p: one filter per column, accumulated over the lags (memory O(T k), also
+        # under the forward-mode Jacobian's tangents)
+        e = W[:, p, 0] * r
+        for j in range(1, min(p, T - 1) + 1):
+            e = e + W[:, p, j] * jnp.concatenate([jnp.zeros_like(r[:j]), r[: T - j]])
+        # startup frames t < p: the order-t predictors
+        n = min(p, T)
+        head = jnp.stack(
+            [sum(W[:, t, j] * r[t - j] for j in range(t + 1)) for t in range(n)]
+        )  # (n, k)
+        e = e.at[:n].set(head)
         return e * valid[:, None]
     rho = jnp.asarray(rho, r.dtype)
     prev = jnp.concatenate([jnp.zeros_like(r[:1]), r[:-1]])
