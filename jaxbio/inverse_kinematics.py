@@ -86,9 +86,10 @@ class IKFrameResult(eqx.Module):
         cost: objective ``f(q)`` at the solution (see module docstring).
         iterations: Levenberg-Marquardt iterations used.
         converged: whether a convergence test passed within the budget: the largest step
-            component is below ``tol``, the cost stopped changing at rounding level, or the
+            component is below ``tol``, the cost stopped changing at rounding level, the
             residual is orthogonal to every free Jacobian column to 1e-8 (MINPACK's gradient
-            test, with the bounds' active set).
+            test, with the bounds' active set), or no step lowers the cost any more at a point
+            that passes that test to 1e-6 (a ``tol`` below what the arithmetic resolves).
         sd: standard deviation [rad or m] of every coordinate for independent marker noise
             of ``marker_noise`` per axis (nv,), the speeds' layout: see
             :func:`coordinate_uncertainty` (0 for locked coordinates).
@@ -461,8 +462,12 @@ def _solve(
         pg = jnp.where(blocked | ~free_now, 0.0, g_now)
         colnorm = jnp.sqrt(jnp.sum(J * J, axis=0)) * jnp.sqrt(2.0 * cost)
         ortho = jnp.all(jnp.abs(pg) <= 1e-8 * colnorm)
-        conv = (~first & accept & (small_step | no_gain)) | ortho
         stalled = ~first & (lam > 1e16)
+        # a stall where no step lowers the computed cost any more (MINPACK's "no further
+        # reduction is possible" at rounding level) is a minimum if the point is stationary to
+        # 1e-6: the tolerance asked for more than the arithmetic can tell
+        at_rounding = stalled & jnp.all(jnp.abs(pg) <= 1e-6 * colnorm)
+        conv = (~first & accept & (small_step | no_gain)) | ortho | at_rounding
         it = s["it"] + jnp.where(first, 0, 1)
         # a phase ends on convergence, stall or its budget; the last one frees everything
         to_next = (phase < last) & (conv | stalled | (it >= (phase + 1) * per_phase))
