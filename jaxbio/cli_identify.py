@@ -948,9 +948,10 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
     dt = float(np.asarray(batch.dt).reshape(-1)[0])
     order = 0
     if window > 0:
-        lags = min(len(c["acf"][0]) - 1 for c in ts.values() if c.get("acf"))
+        lags = min((len(c["acf"][0]) - 1 for c in ts.values() if c.get("acf")), default=0)
         order = int(min(max(1, round(window / dt)), lags))
-        say(f"ML force (GLS): AR({order}) prewhitening ({order * dt:.3f} s of lags)")
+        if order:
+            say(f"ML force (GLS): AR({order}) prewhitening ({order * dt:.3f} s of lags)")
 
     def whitening(c):
         if order:

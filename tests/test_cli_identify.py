@@ -96,6 +96,12 @@ def test_identify_summary_reports_improvement_and_calibrated_ml_force(run):
     assert ml["within_2se"] >= 0.9
     assert ml["se_rms_N"] < 0.2 * ml["peak_N"]
     assert s["truth_errors"]["targets"]["mass_coverage_2se"] >= 0.8
+    # the GLS re-estimate: AR(p) models of the first fit's residuals and the smoothing scale
+    # that the evidence chose for the trial (one of the grid's values)
+    ts = s["term_scale"]
+    assert np.asarray(ts["root_residual"]["acf"]).shape[0] == 6
+    (scale,) = ts["smoothness"]["evidence_scale"]
+    assert 1e-2 <= scale <= 1e3
 
 
 def test_ml_force_csv_holds_the_estimate_that_the_summary_scores(run):
