@@ -18,7 +18,6 @@ heavier smoothing than a trial with impacts (landings, heel strikes), whose data
 fast changes.
 """
 
-import jax
 import numpy as np
 
 from .losses import Loss, TrialBatch
@@ -64,22 +63,11 @@ def smoothing_evidence(
     g, t = flat.split(theta)
     rt, _, _, Jtt, _ = jit(lambda p, g_, t_: p.jacobians(g_, t_))(problem, g, t)
     rt, Jtt = np.asarray(rt, float), np.asarray(Jtt, float)
-    shapes = jax.eval_shape(
-        lambda tk, bk: loss.trial_residuals(param_map, skeleton, theta["body"], tk, bk),
-        jax.tree_util.tree_map(lambda x: x[0], theta["trial"]),
-        jax.tree_util.tree_map(lambda x: x[0], batch),
-    )
     C, K = batch.ncontact, batch.nbasis
-    n_d2 = C * max(K - 2, 0)
-    a = 0
-    smooth_rows = None
-    for name, sd in shapes.items():
-        n = int(np.prod(sd.shape))
-        if name == "smoothness":
-            smooth_rows = (a, a + n_d2, a + n)
-        a += n
+    s0, shape = loss.trial_row_layout(param_map, skeleton, theta, batch)["smoothness"]
+    # the smoothness rows: second differences, then the ridge (see Smoothness.residuals)
+    s1, s2 = s0 + C * max(K - 2, 0), s0 + int(np.prod(shape))
     data = np.ones(rt.shape[1], bool)
-    s0, s1, s2 = smooth_rows
     data[s0:s2] = False
     s_now = (
         np.ones(B) if batch.smooth_scale is None else np.asarray(batch.smooth_scale, float)

@@ -516,17 +516,12 @@ def prewhiten(r, rho, valid):
                 f"prewhiten: `rho` has whitening rows for {W.shape[0]} columns, the residuals "
                 f"have {r.shape[1]}"
             )
-        # frames t >= p: one filter per column, accumulated over the lags (memory O(T k), also
-        # under the forward-mode Jacobian's tangents)
-        e = W[:, p, 0] * r
+        # e[t] = sum_j W[min(t, p), j] r[t-j], accumulated over the lags (memory O(T k), also
+        # under the forward-mode Jacobian's tangents); rows m < j hold zeros at lag j
+        rows = W[:, jnp.minimum(jnp.arange(T), p), :]  # (k, T, p+1)
+        e = rows[:, :, 0].T * r
         for j in range(1, min(p, T - 1) + 1):
-            e = e + W[:, p, j] * jnp.concatenate([jnp.zeros_like(r[:j]), r[: T - j]])
-        # startup frames t < p: the order-t predictors
-        n = min(p, T)
-        head = jnp.stack(
-            [sum(W[:, t, j] * r[t - j] for j in range(t + 1)) for t in range(n)]
-        )  # (n, k)
-        e = e.at[:n].set(head)
+            e = e + rows[:, :, j].T * jnp.concatenate([jnp.zeros_like(r[:j]), r[: T - j]])
         return e * valid[:, None]
     rho = jnp.asarray(rho, r.dtype)
     prev = jnp.concatenate([jnp.zeros_like(r[:1]), r[:-1]])
@@ -776,6 +771,23 @@ class Loss(eqx.Module):
             )
         ctx = TrialContext(skel, tp, batch_k, motion, theta_body)
         return {t.name: t.residuals(ctx) for t in self.trial_terms}
+
+    def trial_row_layout(self, param_map: ParamMap, base_skel: Skeleton, theta: dict, batch):
+        """Where each term's rows lie in a trial's flat residual vector.
+
+        ``{name: (start, shape)}`` in term order, as the solvers stack them; from shapes only
+        (nothing is run).
+        """
+        shapes = jax.eval_shape(
+            lambda tk, bk: self.trial_residuals(param_map, base_skel, theta["body"], tk, bk),
+            jax.tree_util.tree_map(lambda x: x[0], theta["trial"]),
+            jax.tree_util.tree_map(lambda x: x[0], batch),
+        )
+        out, a = {}, 0
+        for name, sd in shapes.items():
+            out[name] = (a, tuple(sd.shape))
+            a += int(np.prod(sd.shape))
+        return out
 
     def global_residuals(self, param_map: ParamMap, base_skel: Skeleton, theta: dict):
         """Residuals of the global terms by name, each (k,)."""

@@ -167,21 +167,14 @@ def gauss_newton(
     rt, rg = np.asarray(rt), np.asarray(rg)
     Jtg, Jtt, Jg = np.asarray(Jtg), np.asarray(Jtt), np.asarray(Jg)
     B, m_t = rt.shape
-    # row layout of the per-trial residual vector, by term
-    shapes = jax.eval_shape(
-        lambda tk, bk: loss.trial_residuals(param_map, skeleton, theta["body"], tk, bk),
-        jax.tree_util.tree_map(lambda x: x[0], theta["trial"]),
-        jax.tree_util.tree_map(lambda x: x[0], trials),
-    )
     c_row = np.ones(m_t)
     term_scale = {}
     valid = np.asarray(trials.valid)
-    a = 0
-    for name, sd in shapes.items():
-        n = int(np.prod(sd.shape))
+    for name, (a, shape) in loss.trial_row_layout(param_map, skeleton, theta, trials).items():
+        n = int(np.prod(shape))
         blk = rt[:, a : a + n]
         if n and name in _TIME_TERMS:
-            T, k = sd.shape
+            T, k = shape
             rb = blk.reshape(B, T, k)
             nrow = float(valid.sum() * k)
             var = float(np.sum(rb * rb) / max(nrow, 1.0))
@@ -195,7 +188,6 @@ def gauss_newton(
                 "acf": _acf(rb, valid).tolist(),
             }
             c_row[a : a + n] = c
-        a += n
     # dense assembly of H and of the scaled "meat"
     n_g, n_t = flat.n_g, flat.n_t
     H = np.zeros((P, P))
