@@ -1015,20 +1015,135 @@ def test_smoothing_evidence_is_the_restricted_likelihood(mini, recovery):
         np.testing.assert_allclose(c[nd:], 0.0, atol=1e-9)  # the prior rows pass through 0
         J2, JR = Jtt[b][nd : nd + C * (K - 2)], Jtt[b][nd + C * (K - 2) :]
         pen = np.abs(np.vstack([J2, JR])).sum(0) > 0
-        X, Z = Jd[:, ~pen], Jd[:, pen]
-        dense = []
-        for lam in scales:
-            P = (lam * J2.T @ J2 + JR.T @ JR)[np.ix_(pen, pen)]
-            S = np.eye(nd) + Z @ np.linalg.solve(P, Z.T)
-            Si = np.linalg.inv(S)
-            XSX = X.T @ Si @ X
-            proj = Si - Si @ X @ np.linalg.solve(XSX, X.T @ Si)
-            dense.append(
-                -0.5 * y @ proj @ y
-                - 0.5 * np.linalg.slogdet(S)[1]
-                - 0.5 * np.linalg.slogdet(XSX)[1]
-            )
-        dense = np.array(dense)
+        dense = np.array(
+            [_dense_evidence(Jd, y, J2, JR, np.full(len(J2), lam), pen) for lam in scales]
+        )
         np.testing.assert_allclose(ev[b] - ev[b, 1], dense - dense[1], rtol=1e-7, atol=1e-6)
     with pytest.raises(ValueError, match="Smoothness"):
         smoothing_evidence(pm, L.Loss((L.CoMTrajectory(1.0, 1e-3),)), batch, th, skeleton=mini)
+
+
+def _dense_evidence(Jd, y, J2, JR, w, pen):
+    """Dense Gaussian restricted log likelihood of data y = Jd theta + e (e ~ N(0, I)), with
+    the prior precision J2^T diag(w) J2 + JR^T JR on the penalised coefficients ``pen`` and
+    a flat prior on the others."""
+    X, Z = Jd[:, ~pen], Jd[:, pen]
+    P = ((J2 * w[:, None]).T @ J2 + JR.T @ JR)[np.ix_(pen, pen)]
+    S = np.eye(len(y)) + Z @ np.linalg.solve(P, Z.T)
+    Si = np.linalg.inv(S)
+    XSX = X.T @ Si @ X
+    proj = Si - Si @ X @ np.linalg.solve(XSX, X.T @ Si)
+    return -0.5 * y @ proj @ y - 0.5 * np.linalg.slogdet(S)[1] - 0.5 * np.linalg.slogdet(XSX)[1]
+
+
+def test_select_smoothing_by_knot_group_maximises_the_restricted_likelihood(mini, recovery):
+    # two smoothing scales per trial (knots near contact changes and the rest): one group
+    # gives the grid maximum of smoothing_evidence; two groups reach an evidence at least as
+    # high, and its gain over the common scale equals that of the dense restricted likelihood
+    # with the second differences scaled row by row; the batch's per-knot smooth_scale enters
+    # the Smoothness rows as that scaling
+    from jaxbio.identification.evidence import select_smoothing, smoothing_evidence
+    from jaxbio.identification.fit import Problem, make_flat
+
+    _, trials = recovery
+    batch, _, th0 = _dyn_setup(mini, trials[:2])
+    pm = PM.param_map(mini, masses=False, com=False, ntrial=2, ncontact=2, nbasis=batch.nbasis)
+    th = pm.init(mini, th0["trial"]["com0"], th0["trial"]["vcom0"])
+    rng = np.random.default_rng(4)
+    th["trial"]["ml"] = jnp.asarray(rng.standard_normal(th["trial"]["ml"].shape))
+    loss = L.Loss((L.CoMTrajectory(1.0, 1e-3), L.RootResidual(1.0, 5.0, 1.0), L.Smoothness()))
+    C, K = batch.ncontact, batch.nbasis
+    scales = 10.0 ** np.linspace(-2, 3, 11)
+    one, ev1 = select_smoothing(
+        pm, loss, batch, th, skeleton=mini, groups=np.zeros((2, K - 2), int), scales=scales
+    )
+    _, ev = smoothing_evidence(pm, loss, batch, th, skeleton=mini, scales=scales)
+    np.testing.assert_allclose(one[:, 0], scales[np.argmax(ev, axis=1)])
+    np.testing.assert_allclose(ev1, ev.max(axis=1), rtol=1e-12)
+    groups = np.zeros((2, K - 2), int)
+    groups[:, : (K - 2) // 3] = 1
+    two, ev2 = select_smoothing(pm, loss, batch, th, skeleton=mini, groups=groups, scales=scales)
+    assert two.shape == (2, 2) and np.all(ev2 >= ev1 - 1e-9)
+    flat = make_flat(th, 2)
+    g, t = flat.split(th)
+    rt, _, _, Jtt, _ = Problem(pm, loss, mini, batch, flat).jacobians(g, t)
+    rt, Jtt, t = np.asarray(rt), np.asarray(Jtt), np.asarray(t)
+    n_s = C * (K - 2) + C * K
+    for b in range(2):
+        c = rt[b] - Jtt[b] @ t[b]
+        nd = len(c) - n_s
+        Jd, y = Jtt[b][:nd], -c[:nd]
+        J2, JR = Jtt[b][nd : nd + C * (K - 2)], Jtt[b][nd + C * (K - 2) :]
+        pen = np.abs(np.vstack([J2, JR])).sum(0) > 0
+        rows = np.tile(groups[b], C)
+        d2 = _dense_evidence(Jd, y, J2, JR, two[b][rows], pen)
+        d1 = _dense_evidence(Jd, y, J2, JR, np.full(len(rows), one[b, 0]), pen)
+        # (the dense inverse of the data covariance resolves the difference to ~1e-6)
+        np.testing.assert_allclose(ev2[b] - ev1[b], d2 - d1, rtol=1e-5, atol=1e-5)
+    # per-knot smooth_scale = the group scales row by row
+    row_scale = np.take_along_axis(two, groups, axis=1)
+    b2 = eqx.tree_at(
+        lambda x: x.smooth_scale, batch, jnp.asarray(row_scale), is_leaf=lambda x: x is None
+    )
+    r_rows = Problem(pm, loss, mini, b2, flat).jacobians(g, jnp.asarray(t))[0]
+    s0, _ = loss.trial_row_layout(pm, mini, th, batch)["smoothness"]
+    got = np.asarray(r_rows)[:, s0 : s0 + C * (K - 2)]
+    base = rt[:, s0 : s0 + C * (K - 2)]
+    np.testing.assert_allclose(got, base * np.sqrt(np.tile(row_scale, (1, C))), rtol=1e-12)
+    with pytest.raises(ValueError, match="groups"):
+        select_smoothing(pm, loss, batch, th, skeleton=mini, groups=np.zeros((2, 3), int))
+
+
+def test_transition_knots_mark_the_knots_near_contact_changes():
+    t = np.arange(0, 1.0, 0.01)
+    contact = np.ones((len(t), 2))
+    contact[50:, 1] = 0.0  # take-off of the second contact between 0.49 and 0.50 s
+    basis = L.refined_bspline_basis(t, 0.1)[None]
+    rows = L.transition_knots([{"time": t, "contact": contact}], basis, 0.15)
+    peaks = t[np.argmax(basis[0], axis=0)][1:-1]
+    np.testing.assert_array_equal(rows[0], (np.abs(peaks - 0.495) <= 0.15).astype(int))
+    assert 0 < rows.sum() < rows.size
+    none = L.transition_knots([{"time": t, "contact": np.ones((len(t), 2))}], basis, 0.15)
+    assert not none.any()
+
+
+def test_two_step_covariance_is_the_implicit_derivative_of_the_re_estimate(mini, recovery):
+    # the per-trial re-estimate with the segments held at g moves by D dg when g moves by dg;
+    # two_step_trial_cov with Cov(g) = e_i e_i^T returns D e_i (D e_i)^T, compared here with
+    # the finite difference of the re-estimate (residuals affine in t: two Gauss-Newton steps
+    # solve it)
+    from jaxbio.identification.fit import Problem, make_flat
+    from jaxbio.identification.uncertainty import two_step_trial_cov
+
+    _, trials = recovery
+    batch, pm, th0 = _dyn_setup(mini, trials[:2], inertia="scale")
+    loss = L.Loss((L.CoMTrajectory(1.0, 1e-3), L.RootResidual(1.0, 5.0, 1.0), L.Smoothness()))
+    flat = make_flat(th0, 2)
+    g0, t0 = flat.split(th0)
+
+    def re_estimate(g):
+        t = t0
+        for _ in range(2):
+            rt, _, _, Jtt, _ = Problem(pm, loss, mini, batch, flat).jacobians(g, t)
+            step = jnp.stack(
+                [jnp.linalg.solve(Jtt[b].T @ Jtt[b], Jtt[b].T @ rt[b]) for b in range(2)]
+            )
+            t = t - step
+        return np.asarray(t)
+
+    t_star = re_estimate(g0)
+    theta = flat.join(g0, jnp.asarray(t_star))
+    rng = np.random.default_rng(5)
+    for i in rng.choice(flat.n_g, size=3, replace=False):
+        e = np.zeros(flat.n_g)
+        e[i] = 1.0
+        added = two_step_trial_cov(pm, loss, batch, theta, np.outer(e, e), skeleton=mini)
+        h = 1e-5
+        fd = (re_estimate(g0 + h * e) - re_estimate(g0 - h * e)) / (2 * h)
+        for b in range(2):
+            # (Gauss-Newton: the residuals times their cross-curvature in (t, g) are left
+            # out, which these small residuals make a ~1e-4 relative effect)
+            np.testing.assert_allclose(added[b], np.outer(fd[b], fd[b]), rtol=1e-3, atol=1e-9)
+        assert np.abs(fd).max() > 1e-6  # the segments do move the re-estimate
+    with pytest.raises(ValueError, match="global_cov"):
+        two_step_trial_cov(pm, loss, batch, theta, np.eye(2), skeleton=mini)

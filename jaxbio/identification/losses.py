@@ -99,8 +99,8 @@ class TrialBatch(eqx.Module):
             transitions, or None (1).
         ml_scale: per-frame multiplier of each contact's medial-lateral spline (B, T, C), or
             None (the 0/1 ``contact`` flag). See ``ml_shape`` of :func:`make_batch`.
-        smooth_scale: per-trial multiplier of the :class:`Smoothness` term's second-difference
-            penalty (B,), or None (1).
+        smooth_scale: multiplier of the :class:`Smoothness` term's second-difference
+            penalty per trial (B,) or per trial and knot (B, K-2), or None (1).
     """
 
     dt: Float[Array, " B"]
@@ -121,7 +121,7 @@ class TrialBatch(eqx.Module):
     motion: BodyMotion | None = None
     root_weight: Float[Array, "B T"] | None = None
     ml_scale: Float[Array, "B T C"] | None = None
-    smooth_scale: Float[Array, " B"] | None = None
+    smooth_scale: Float[Array, " B"] | Float[Array, "B K2"] | None = None
 
     @property
     def ml_weight(self) -> Float[Array, "... T C"]:
@@ -219,6 +219,30 @@ def contact_events(trial: dict) -> np.ndarray:
     ch = np.flatnonzero(np.any(c[1:] != c[:-1], axis=1))
     t = np.asarray(trial["time"], dtype=np.float64)
     return 0.5 * (t[ch] + t[ch + 1])
+
+
+def transition_knots(trials: Sequence[dict], basis, half_width: float) -> np.ndarray:
+    """Which second-difference rows of the ML spline lie near a contact change, (B, K-2).
+
+    Row ``j`` couples coefficients ``j, j+1, j+2``; it is marked (1) when the peak of basis
+    function ``j+1`` lies within ``half_width`` [s] of a contact change of its trial
+    (:func:`contact_events`), else 0. Basis functions without support on a trial are 0.
+    """
+    basis = np.asarray(basis)
+    B, _, K = basis.shape
+    out = np.zeros((B, max(K - 2, 0)), int)
+    for b, tr in enumerate(trials):
+        t = np.asarray(tr["time"], dtype=np.float64)
+        ev = contact_events(tr)
+        if not ev.size or half_width <= 0:
+            continue
+        bb = basis[b, : len(t)]
+        for j in range(K - 2):
+            col = bb[:, j + 1]
+            if np.any(col > 0):
+                tc = t[int(np.argmax(col))]
+                out[b, j] = int(np.any(np.abs(ev - tc) <= half_width))
+    return out
 
 
 def make_batch(
@@ -696,7 +720,8 @@ class Smoothness(AbstractTerm):
 
     Second differences of the coefficients / ``sigma`` [N], plus a weak ridge (coefficients /
     ``ridge`` [N]) that keeps unsupported basis functions at zero. A trial's
-    ``batch.smooth_scale`` multiplies its second-difference penalty (not the ridge).
+    ``batch.smooth_scale`` multiplies its second-difference penalty (not the ridge), per
+    trial or per knot.
     """
 
     weight: float = 1.0

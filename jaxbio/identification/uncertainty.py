@@ -48,7 +48,7 @@ class Uncertainty:
         flagged: names of the flagged quantities.
         term_scale: per loss term, ``{"variance": s^2, "tau": tau, "rho": lag-1
             autocorrelation, "n": rows, "acf": autocorrelations per residual column
-            (k, L+1)}``.
+            (k, L+1), "col_variance": mean square per residual column (k,)}``.
         whitened_eig: eigenvalues of the prior-whitened posterior covariance (ascending).
         trial_cov: per-trial covariance of the per-trial parameters (B, n_t, n_t).
         ml_se: SE of the estimated medial-lateral force of each contact (B, T, C) [N], or None.
@@ -57,6 +57,8 @@ class Uncertainty:
             determined while the total is not: this includes the contacts' covariance, which
             the root sum of squares of ``ml_se`` does not.
         cov: covariance matrix of the quantities.
+        global_cov: covariance of the flattened shared parameters ``theta["body"]`` (the
+            optimiser's coordinates, not the physical quantities), (n_g, n_g), or None.
     """
 
     names: list[str]
@@ -72,6 +74,7 @@ class Uncertainty:
     ml_se: np.ndarray | None = None
     ml_total_se: np.ndarray | None = None
     cov: np.ndarray | None = None
+    global_cov: np.ndarray | None = None
 
     def table(self) -> list[dict]:
         """One dict per quantity: name, value, se, prior_sd, flagged."""
@@ -186,6 +189,9 @@ def gauss_newton(
                 "rho": rho,
                 "n": int(nrow),
                 "acf": _acf(rb, valid).tolist(),
+                "col_variance": (
+                    np.sum(rb * rb, axis=(0, 1)) / max(float(valid.sum()), 1.0)
+                ).tolist(),
             }
             c_row[a : a + n] = c
     # dense assembly of H and of the scaled "meat"
@@ -297,6 +303,7 @@ def gauss_newton(
         ml_se=ml_se,
         ml_total_se=ml_total_se,
         cov=cov_p,
+        global_cov=cov[:n_g, :n_g],
     )
 
 
@@ -332,3 +339,53 @@ def ml_force_se(theta_trial: dict, trials: TrialBatch, trial_cov) -> tuple:
         var_sum = np.einsum("tci,cidj,tdj->t", G, Ck, G)
         ml_total_se[k] = np.sqrt(np.clip(var_sum, 0, None))
     return ml_se, ml_total_se
+
+
+def two_step_trial_cov(
+    param_map: ParamMap,
+    loss: Loss,
+    trials: TrialBatch,
+    theta: dict,
+    global_cov,
+    *,
+    skeleton,
+) -> np.ndarray:
+    """Covariance that fixed shared parameters add to a re-estimate of the per-trial ones.
+
+    A second step that re-estimates each trial's parameters ``t_b`` with the shared ones
+    ``g`` held at a first step's estimate inherits that estimate's uncertainty: by the
+    implicit function theorem at the optimum, ``d t_b / d g = -(J_t^T J_t)^-1 J_t^T J_g``,
+    and ``D_b Cov(g) D_b^T`` adds to the second step's own covariance (the two-step
+    correction of Murphy and Topel, 1985, without its cross term between the steps).
+
+    Args:
+        param_map: the parameter map with the shared parameters free.
+        loss: the second step's loss (its residuals at the optimum).
+        trials: the data.
+        theta: the optimum (shared parameters from the first step).
+        global_cov: covariance of the flattened shared parameters (n_g, n_g)
+            (:attr:`Uncertainty.global_cov`).
+        skeleton: base skeleton of ``param_map``.
+
+    Returns:
+        The added covariance per trial (B, n_t, n_t).
+    """
+    from .fit import Problem, jit, make_flat
+
+    flat = make_flat(theta, trials.ntrial)
+    cov_g = np.asarray(global_cov, float)
+    if cov_g.shape != (flat.n_g, flat.n_g):
+        raise ValueError(
+            f"two_step_trial_cov: `global_cov` must be ({flat.n_g}, {flat.n_g}) for the "
+            f"shared parameters of `theta`, got {cov_g.shape}"
+        )
+    problem = Problem(param_map, loss, skeleton, trials, flat)
+    g, t = flat.split(theta)
+    _, _, Jtg, Jtt, _ = jit(lambda p, g_, t_: p.jacobians(g_, t_), fast_compile=True)(problem, g, t)
+    Jtg, Jtt = np.asarray(Jtg, float), np.asarray(Jtt, float)
+    out = np.zeros((trials.ntrial, flat.n_t, flat.n_t))
+    for b in range(trials.ntrial):
+        A = Jtt[b].T @ Jtt[b]
+        D = -np.linalg.pinv(A, hermitian=True) @ (Jtt[b].T @ Jtg[b])
+        out[b] = D @ cov_g @ D.T
+    return out
