@@ -303,6 +303,27 @@ SCHEMA = Table(
                     "after the GLS, scale each trial's ML-force smoothing by maximum "
                     "marginal likelihood (evidence) and solve again",
                 ),
+                "ml_se_segments": _opt(
+                    bool,
+                    True,
+                    "the ML force's SE after the GLS re-estimate includes the uncertainty of "
+                    "the segment parameters held fixed there (two-step covariance)",
+                ),
+                "ml_smooth_transitions": _opt(
+                    bool,
+                    True,
+                    "with ml_smooth_evidence and knot_refine > 0: the knots within knot_refine "
+                    "of a contact change get a smoothing scale of their own (also by evidence)",
+                ),
+                "ml_se_check": _opt(
+                    str,
+                    "scale",
+                    "'scale': estimate the other horizontal force component (measured) the "
+                    "same way, segments fixed, and scale each trial's ML-force SE by that "
+                    "check's RMS error / SE ratio where above 1; 'report': the check only; "
+                    "'none'",
+                    choices=("none", "report", "scale"),
+                ),
                 "transition_mask": _opt(
                     float,
                     0.05,
@@ -916,11 +937,120 @@ def identify_segments(cfg, skel, trials, say, progress=True):
         and sol.uncertainty is not None
         and sol.status != "diverged"
     ):
-        sol = _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt)
+        sol = _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt, trials, skel)
+        if ic["ml_se_check"] != "none" and sol.uncertainty.ml_total_se is not None:
+            sol = _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, skel)
     return sol, pm, loss, batch, theta0
 
 
-def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
+_CHECK_MIN_FRAMES = 20  # frames in contact that a zone of the SE check needs for a ratio
+
+
+def _near_contact_change(tr: dict, half_width: float) -> np.ndarray:
+    """Frames of a trial within ``half_width`` [s] of a contact change (bool, (T,))."""
+    from .identification import losses as L
+
+    t = np.asarray(tr["time"], dtype=np.float64)
+    ev = L.contact_events(tr)
+    if not ev.size or half_width <= 0:
+        return np.zeros(t.shape, bool)
+    return np.min(np.abs(t[:, None] - ev[None, :]), axis=1) <= half_width
+
+
+def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel):
+    """Calibrate the ML force's SE on the measured horizontal component (the other axis).
+
+    The other horizontal component of the ground reaction is measured; estimating it the
+    same way as the ML force (segments fixed, same GLS, its own smoothing by evidence) and
+    comparing with its measurement shows how far the SEs of such an estimate fall short of
+    its actual errors on these data: the systematic errors of real recordings (soft tissue,
+    marker placement, force-plate offsets) are not in the noise model. Per trial, the ratio
+    ``r = RMS(error / SE)`` over the frames in contact, once for the frames within
+    ``identify.knot_refine`` of a contact change (where smoothing a transient biases the
+    estimate) and once for the rest; with ``identify.ml_se_check = "scale"``, the ML force's
+    SE is scaled by ``max(r, 1)`` of its zone, and the trial's parameter covariance by the
+    square of the larger factor. The check's force is compared with its measurement, noise
+    included, so the ratio errs on the high side.
+    """
+    import equinox as eqx
+    import jax
+
+    from .identification import losses as L
+
+    ml = cfg["identify"]["ml_axis"]
+    if ml == 2:
+        say("ML force SE check: skipped (the estimated axis is the vertical one)")
+        return sol
+    ax = 1 - ml
+    name = "xyz"[ax]
+    batch_c = dataclasses.replace(batch, ml_axis=ax, smooth_scale=None)
+    tr0 = sol.theta["trial"]
+    zero = jax.tree.map(np.zeros_like, tr0)
+    th0 = {
+        "body": sol.theta["body"],
+        "trial": {k: (zero[k] if k == "ml_coef" else v) for k, v in tr0.items()},
+    }
+    sol0 = eqx.tree_at(lambda s: s.theta, sol, th0)
+    quiet = lambda m: say(f"SE check ({name}): {m}")  # noqa: E731
+    sol_c = _refine_ml(cfg, sol0, pm, loss, batch_c, quiet, progress, opt, trials, base_skel)
+    se_c = sol_c.uncertainty.ml_total_se
+    if se_c is None or sol_c is sol0:
+        say(f"ML force SE check: the {name} re-estimate failed; SEs left as they are")
+        return sol
+    tp = sol_c.trial_params
+    f_c = np.asarray(jax.vmap(L.total_forces)(batch_c, tp))[..., ax].sum(-1)
+    meas = np.asarray(batch.force)[..., ax].sum(-1)
+    hw = cfg["identify"]["knot_refine"]
+    rows, factor = [], np.ones(np.shape(se_c)[:2])
+    for k, tr in enumerate(trials):
+        n = len(tr["time"])
+        s_k = np.asarray(se_c[k, :n])
+        on = s_k > 0
+        err = f_c[k, :n] - meas[k, :n]
+        z = np.where(on, err / np.where(on, s_k, 1.0), 0.0)
+        near = _near_contact_change(tr, hw)
+        row = {
+            "trial": tr["name"],
+            "rms_N": _rms(err[on]) if on.any() else None,
+            "se_rms_N": _rms(s_k[on]) if on.any() else None,
+            "ratio": _rms(z[on]) if on.any() else None,
+            "within_2se": float(np.mean(np.abs(z[on]) <= 2)) if on.any() else None,
+        }
+        # one ratio for the frames near contact changes, one for the rest, where each has
+        # enough frames in contact (else the trial's)
+        r_all = row["ratio"] if row["ratio"] is not None else 1.0
+        zones = {}
+        for label, m in (("steady", ~near), ("transition", near)):
+            sel = on & m
+            zones[label] = _rms(z[sel]) if sel.sum() >= _CHECK_MIN_FRAMES else r_all
+            factor[k, :n][m] = max(zones[label], 1.0)
+        row["ratio_steady"], row["ratio_transition"] = zones["steady"], zones["transition"]
+        rows.append(row)
+    say(
+        f"ML force SE check on the measured {name} force: RMS error / SE per trial "
+        "(steady / near contact changes) "
+        + ", ".join(f"{r['ratio_steady']:.2f}/{r['ratio_transition']:.2f}" for r in rows)
+    )
+    unc = sol.uncertainty
+    check = {"axis": ax, "trials": rows, "applied": cfg["identify"]["ml_se_check"] == "scale"}
+    if check["applied"]:
+        # the parameters' covariance takes the larger of a trial's two factors
+        f_cov = factor.max(axis=1)[:, None, None]
+        unc = dataclasses.replace(
+            unc,
+            ml_se=np.asarray(unc.ml_se) * factor[:, :, None],
+            ml_total_se=np.asarray(unc.ml_total_se) * factor,
+            trial_cov=None if unc.trial_cov is None else np.asarray(unc.trial_cov) * f_cov**2,
+        )
+        check["factor"] = [
+            {"steady": max(r["ratio_steady"], 1.0), "transition": max(r["ratio_transition"], 1.0)}
+            for r in rows
+        ]
+    unc = dataclasses.replace(unc, term_scale={**unc.term_scale, "ml_se_check": check})
+    return eqx.tree_at(lambda s: s.uncertainty, sol, unc)
+
+
+def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel):
     """Re-estimate the per-trial parameters (ML force, initial CoM state), segments fixed.
 
     Generalised least squares: each data term is prewhitened by an AR(p) model of the first
@@ -931,7 +1061,11 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
     lag-1 correlation, would weight exactly that band the most. With
     ``identify.ml_smooth_evidence``, each trial's spline smoothing is then scaled by maximum
     marginal likelihood (:func:`~jaxbio.identification.evidence.smoothing_evidence`) and the
-    GLS solved again; the scales are reported as ``term_scale.smoothness.evidence_scale``.
+    GLS solved again; the scales are reported as ``term_scale.smoothness.evidence_scale``
+    (and ``evidence_scale_transition`` for the knots near contact changes, with
+    ``identify.ml_smooth_transitions``). With ``identify.ml_se_segments``, the SE of the
+    re-estimate includes the uncertainty of the segment parameters it holds fixed
+    (:func:`~jaxbio.identification.uncertainty.two_step_trial_cov`).
     """
     import equinox as eqx
 
@@ -999,19 +1133,38 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
         return sol
     scales = None
     if cfg["identify"]["ml_smooth_evidence"]:
-        from .identification.evidence import smoothing_evidence
+        from .identification.evidence import select_smoothing
 
-        grid, ev = smoothing_evidence(pm_b, loss_b, batch, sol_b.theta, skeleton=skel)
-        best = grid[np.argmax(ev, axis=1)]
-        scales = [float(x) for x in best]
-        say(
-            "ML force: smoothing scaled by evidence per trial: "
-            + ", ".join(f"{x:.3g}" for x in best)
-        )
+        hw = cfg["identify"]["knot_refine"]
+        groups = np.zeros((batch.ntrial, max(batch.nbasis - 2, 0)), int)
+        if cfg["identify"]["ml_smooth_transitions"] and hw > 0:
+            groups = L.transition_knots(trials, batch.basis, hw)
+        best, _ = select_smoothing(pm_b, loss_b, batch, sol_b.theta, skeleton=skel, groups=groups)
+        scales = {"evidence_scale": [float(x) for x in best[:, 0]]}
+        row_scale = np.take_along_axis(best, groups, axis=1)
+        if best.shape[1] == 1:
+            say(
+                "ML force: smoothing scaled by evidence per trial: "
+                + ", ".join(f"{x:.3g}" for x in best[:, 0])
+            )
+        else:
+            # the knots within knot_refine of a contact change have a scale of their own
+            has = [bool(np.any(g == 1)) for g in groups]
+            scales["evidence_scale_transition"] = [
+                float(x) if h else None for x, h in zip(best[:, 1], has, strict=True)
+            ]
+            say(
+                "ML force: smoothing scaled by evidence per trial (steady / near contact "
+                "changes): "
+                + ", ".join(
+                    f"{x:.3g}/{y:.3g}" if h else f"{x:.3g}"
+                    for (x, y), h in zip(best, has, strict=True)
+                )
+            )
         batch_e = eqx.tree_at(
             lambda b: b.smooth_scale,
             batch,
-            np.asarray(best, np.asarray(batch.dt).dtype),
+            np.asarray(row_scale, np.asarray(batch.dt).dtype),
             is_leaf=lambda x: x is None,
         )
         sol_e = fit(
@@ -1028,20 +1181,35 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt):
         )
         say(f"ML force (evidence smoothing): {sol_e.status} after {sol_e.steps} steps")
         if sol_e.status != "diverged":
-            sol_b = sol_e
+            sol_b, batch = sol_e, batch_e
         else:
             scales = None
     merged = {"body": sol.theta["body"], "trial": sol_b.theta["trial"]}
     unc = sol.uncertainty
     if sol_b.uncertainty is not None:
-        unc = dataclasses.replace(
-            unc,
-            ml_se=sol_b.uncertainty.ml_se,
-            ml_total_se=sol_b.uncertainty.ml_total_se,
-            trial_cov=sol_b.uncertainty.trial_cov,
-        )
+        trial_cov = sol_b.uncertainty.trial_cov
+        ml_se, ml_total_se = sol_b.uncertainty.ml_se, sol_b.uncertainty.ml_total_se
+        cov_g = sol.uncertainty.global_cov
+        if (
+            cfg["identify"]["ml_se_segments"]
+            and cov_g is not None
+            and cov_g.size
+            and np.all(np.isfinite(cov_g))
+            and trial_cov is not None
+        ):
+            from .identification.uncertainty import ml_force_se, two_step_trial_cov
+
+            trial_cov = trial_cov + two_step_trial_cov(
+                pm, loss_b, batch, merged, cov_g, skeleton=base_skel
+            )
+            ml_se, ml_total_se = ml_force_se(merged["trial"], batch, trial_cov)
+            say(
+                "ML force: SE with the segment parameters' uncertainty "
+                f"{_rms(sol_b.uncertainty.ml_total_se):.2f} -> {_rms(ml_total_se):.2f} N RMS"
+            )
+        unc = dataclasses.replace(unc, ml_se=ml_se, ml_total_se=ml_total_se, trial_cov=trial_cov)
     if scales is not None:
-        ts_out = {**unc.term_scale, "smoothness": {"evidence_scale": scales}}
+        ts_out = {**unc.term_scale, "smoothness": scales}
         unc = dataclasses.replace(unc, term_scale=ts_out)
     return eqx.tree_at(
         lambda s: (s.theta, s.trial_params, s.uncertainty),
@@ -1547,14 +1715,27 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
             "flags": kin_sol.uncertainty.flags if kin_sol.uncertainty else [],
         }
     unc = dyn.uncertainty
+    check = None
     if unc is not None:
         out["estimates"] = unc.table()
         out["flags"] = list(unc.flags) + _prior_conflicts(out["estimates"], skel_k)
-        out["term_scale"] = unc.term_scale
+        ts = dict(unc.term_scale)
+        check = ts.pop("ml_se_check", None)
+        out["term_scale"] = ts
+        if check is not None:
+            out["ml_se_check"] = check
     # ML force: estimate vs measured (or true)
     if cfg["identify"]["estimate_ml"]:
         rows = []
-        pooled = {"est": [], "ref": [], "ref2": [], "inside": [], "kinematic": []}
+        pooled = {
+            "est": [],
+            "ref": [],
+            "ref2": [],
+            "inside": [],
+            "inside2": [],
+            "inside_unscaled": [],
+            "kinematic": [],
+        }
         for k, tr in enumerate(trials):
             n = len(tr["time"])
             est = f_a[k, :n, :, ml].sum(-1)
@@ -1586,6 +1767,15 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
                     float(np.mean(np.abs(est - ref)[on] <= 2 * s_k[on])) if on.any() else None
                 )
                 pooled["inside"].append((np.abs(est - ref) <= 2 * s_k)[on])
+                if on.any():
+                    row["error_se_ratio"] = _rms(((est - ref) / np.where(on, s_k, 1.0))[on])
+                    if check is not None and check.get("applied"):
+                        fk = check["factor"][k]
+                        near = _near_contact_change(tr, cfg["identify"]["knot_refine"])
+                        f_k = np.where(near, fk["transition"], fk["steady"])[on]
+                        inside_u = np.abs(est - ref)[on] <= 2 * s_k[on] / f_k
+                        row["within_2se_unscaled"] = float(np.mean(inside_u))
+                        pooled["inside_unscaled"].append(inside_u)
             # the other reading of the reference: the true force in the analysis band
             # (synthetic), or the measured force before the low-pass (recorded)
             fc = cfg["preprocess"]["cutoff"]
@@ -1597,6 +1787,10 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
                     ref2 = np.asarray(tr[key])[:, :, ml].sum(-1)
                     pooled["ref2"].append((label, ref2))
                     row["also"] = _error_stats(est, ref2, label)
+                    if tse is not None and on.any():
+                        inside2 = (np.abs(est - ref2) <= 2 * s_k)[on]
+                        row["also"]["within_2se"] = float(np.mean(inside2))
+                        pooled["inside2"].append(inside2)
             rows.append(row)
         out["ml_force"] = rows
         if rows:
@@ -1628,6 +1822,10 @@ def _pooled_ml(rows, pooled) -> dict:
     if len(pooled["ref2"]) == len(pooled["est"]):
         ref2 = np.concatenate([r for _, r in pooled["ref2"]])
         out["also"] = _error_stats(est, ref2, pooled["ref2"][0][0])
+        if pooled["inside2"]:
+            out["also"]["within_2se"] = float(np.mean(np.concatenate(pooled["inside2"])))
+    if pooled["inside_unscaled"]:
+        out["within_2se_unscaled"] = float(np.mean(np.concatenate(pooled["inside_unscaled"])))
     # the same error of two readings without identification, for scale
     out["baselines"] = {
         "zero_N": _rms(ref),
@@ -2034,6 +2232,11 @@ def results_table(summary: dict) -> str:
             + (
                 f"; against the {row['also']['reference']}: {row['also']['rms_N']:.2f} N = "
                 f"{row['also']['rms_pct_of_peak']:.1f} % of its peak {row['also']['peak_N']:.1f} N"
+                + (
+                    f", {100 * row['also']['within_2se']:.0f} % within 2 SE"
+                    if row["also"].get("within_2se") is not None
+                    else ""
+                )
                 if "also" in row
                 else ""
             )
@@ -2049,6 +2252,26 @@ def results_table(summary: dict) -> str:
                 else ""
             )
         )
+        if a.get("within_2se") is not None:
+            lines.append(
+                f"  {100 * a['within_2se']:.0f} % of the frames within 2 SE"
+                + (
+                    f" ({100 * a['within_2se_unscaled']:.0f} % before the SE check's scaling)"
+                    if a.get("within_2se_unscaled") is not None
+                    else ""
+                )
+            )
+        chk = summary.get("ml_se_check")
+        if chk:
+            name = "xyz"[chk["axis"]]
+            lines.append(
+                f"  SE check on the measured {name} force (estimated the same way): RMS error / "
+                "SE per trial "
+                + ", ".join(
+                    f"{r['ratio']:.2f}" if r["ratio"] is not None else "-" for r in chk["trials"]
+                )
+                + ("; ML-force SEs scaled by max(1, ratio)" if chk["applied"] else "")
+            )
         if "baselines" in a:
             b = a["baselines"]
             lines.append(

@@ -94,6 +94,7 @@ def test_identify_summary_reports_improvement_and_calibrated_ml_force(run):
     assert 0 < ml["also"]["rms_N"] and abs(ml["also"]["peak_N"] / ml["peak_N"] - 1) < 0.2
     # the 2-SE band of the total ML force holds the truth, and it is not uselessly wide
     assert ml["within_2se"] >= 0.9
+    assert ml["also"]["within_2se"] >= 0.9  # and the truth in the analysis band
     assert ml["se_rms_N"] < 0.2 * ml["peak_N"]
     assert s["truth_errors"]["targets"]["mass_coverage_2se"] >= 0.8
     # the GLS re-estimate: AR(p) models of the first fit's residuals and the smoothing scale
@@ -335,3 +336,41 @@ def eqx_set_marker(skel, k, p):
     import jax.numpy as jnp
 
     return eqx.tree_at(lambda s: s.marker_pos, skel, skel.marker_pos.at[k].set(jnp.asarray(p)))
+
+
+def test_ml_force_se_is_scaled_by_the_check_on_the_measured_horizontal_force(run, tmp_path):
+    import csv
+
+    _, cfg, out = run
+    s = json.loads((out / "summary.json").read_text())
+    chk = s["ml_se_check"]
+    assert chk["axis"] == 0 and chk["applied"]  # the AP force, measured, estimated alike
+    (row,) = chk["trials"]
+    assert np.isfinite(row["ratio"]) and row["ratio"] > 0 and row["se_rms_N"] > 0
+    # a sway has no contact changes: all its frames take the steady zone's factor
+    assert row["ratio_steady"] == row["ratio"]
+    (fk,) = chk["factor"]
+    factor = fk["steady"]
+    assert factor == max(row["ratio"], 1.0)
+    # the same run with the check reported only: same estimate, SEs smaller by the factor
+    out2 = tmp_path / "report"
+    args = ["identify", str(cfg), "--out", str(out2), "-q", "--set"]
+    assert main([*args, 'identify.ml_se_check="report"']) == 0
+    s2 = json.loads((out2 / "summary.json").read_text())
+    assert not s2["ml_se_check"]["applied"] and "factor" not in s2["ml_se_check"]
+    np.testing.assert_allclose(s2["ml_se_check"]["trials"][0]["ratio"], row["ratio"], rtol=1e-9)
+
+    def read(d):
+        rows = list(csv.DictReader((d / "ml_force.csv").open()))
+        est = np.array([float(r["estimate_total_N"]) for r in rows])
+        return est, np.array([float(r["estimate_total_se_N"]) for r in rows])
+
+    (e1, se1), (e2, se2) = read(out), read(out2)
+    np.testing.assert_allclose(e1, e2, rtol=1e-9, atol=1e-9)
+    on = se2 > 0
+    assert on.any()
+    np.testing.assert_allclose(se1[on] / se2[on], factor, rtol=1e-4)  # 6 digits in the CSV
+    (ml,) = s["ml_force"]
+    np.testing.assert_allclose(
+        ml["within_2se_unscaled"], s2["ml_force"][0]["within_2se"], rtol=1e-12
+    )
