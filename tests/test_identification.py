@@ -986,12 +986,7 @@ def test_smoothing_evidence_is_the_restricted_likelihood(mini, recovery):
     from jaxbio.identification.evidence import smoothing_evidence
     from jaxbio.identification.fit import Problem, make_flat
 
-    _, trials = recovery
-    batch, _, th0 = _dyn_setup(mini, trials[:2])
-    pm = PM.param_map(mini, masses=False, com=False, ntrial=2, ncontact=2, nbasis=batch.nbasis)
-    th = pm.init(mini, th0["trial"]["com0"], th0["trial"]["vcom0"])
-    rng = np.random.default_rng(3)
-    th["trial"]["ml"] = jnp.asarray(rng.standard_normal(th["trial"]["ml"].shape))
+    batch, pm, th = _segments_fixed(mini, recovery, seed=3)
     W = L.ar_whitening(np.tile([1.0, 0.8, 0.5], (6, 1)), 2)
     loss = L.Loss(
         (
@@ -1023,6 +1018,17 @@ def test_smoothing_evidence_is_the_restricted_likelihood(mini, recovery):
         smoothing_evidence(pm, L.Loss((L.CoMTrajectory(1.0, 1e-3),)), batch, th, skeleton=mini)
 
 
+def _segments_fixed(mini, recovery, seed):
+    """Two trials, a map with the segments fixed, and random ML-force coefficients."""
+    _, trials = recovery
+    batch, _, th0 = _dyn_setup(mini, trials[:2])
+    pm = PM.param_map(mini, masses=False, com=False, ntrial=2, ncontact=2, nbasis=batch.nbasis)
+    th = pm.init(mini, th0["trial"]["com0"], th0["trial"]["vcom0"])
+    rng = np.random.default_rng(seed)
+    th["trial"]["ml"] = jnp.asarray(rng.standard_normal(th["trial"]["ml"].shape))
+    return batch, pm, th
+
+
 def _dense_evidence(Jd, y, J2, JR, w, pen):
     """Dense Gaussian restricted log likelihood of data y = Jd theta + e (e ~ N(0, I)), with
     the prior precision J2^T diag(w) J2 + JR^T JR on the penalised coefficients ``pen`` and
@@ -1045,12 +1051,7 @@ def test_select_smoothing_by_knot_group_maximises_the_restricted_likelihood(mini
     from jaxbio.identification.evidence import select_smoothing, smoothing_evidence
     from jaxbio.identification.fit import Problem, make_flat
 
-    _, trials = recovery
-    batch, _, th0 = _dyn_setup(mini, trials[:2])
-    pm = PM.param_map(mini, masses=False, com=False, ntrial=2, ncontact=2, nbasis=batch.nbasis)
-    th = pm.init(mini, th0["trial"]["com0"], th0["trial"]["vcom0"])
-    rng = np.random.default_rng(4)
-    th["trial"]["ml"] = jnp.asarray(rng.standard_normal(th["trial"]["ml"].shape))
+    batch, pm, th = _segments_fixed(mini, recovery, seed=4)
     loss = L.Loss((L.CoMTrajectory(1.0, 1e-3), L.RootResidual(1.0, 5.0, 1.0), L.Smoothness()))
     C, K = batch.ncontact, batch.nbasis
     scales = 10.0 ** np.linspace(-2, 3, 11)
