@@ -321,7 +321,7 @@ SCHEMA = Table(
                     "'scale': estimate the other horizontal force component (measured) the "
                     "same way, segments fixed, and scale each trial's ML-force SE by that "
                     "check's RMS error / SE ratio where above 1; 'report': the check only; "
-                    "'none'",
+                    "'none' (e.g. for force data without that component)",
                     choices=("none", "report", "scale"),
                 ),
                 "transition_mask": _opt(
