@@ -1006,6 +1006,9 @@ def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel
         n = len(tr["time"])
         s_k = np.asarray(se_c[k, :n])
         on = s_k > 0
+        if on.any() and not np.any(np.abs(meas[k, :n][on]) > 0):
+            say(f"ML force SE check: trial {tr['name']} has no measured {name} force; not checked")
+            on = np.zeros_like(on)
         err = f_c[k, :n] - meas[k, :n]
         z = np.where(on, err / np.where(on, s_k, 1.0), 0.0)
         near = _near_contact_change(tr, hw)
@@ -1041,6 +1044,7 @@ def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel
             ml_se=np.asarray(unc.ml_se) * factor[:, :, None],
             ml_total_se=np.asarray(unc.ml_total_se) * factor,
             trial_cov=None if unc.trial_cov is None else np.asarray(unc.trial_cov) * f_cov**2,
+            ml_se_factor=factor,
         )
         check["factor"] = [
             {"steady": max(r["ratio_steady"], 1.0), "transition": max(r["ratio_transition"], 1.0)}
@@ -1769,10 +1773,8 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
                 pooled["inside"].append((np.abs(est - ref) <= 2 * s_k)[on])
                 if on.any():
                     row["error_se_ratio"] = _rms(((est - ref) / np.where(on, s_k, 1.0))[on])
-                    if check is not None and check.get("applied"):
-                        fk = check["factor"][k]
-                        near = _near_contact_change(tr, cfg["identify"]["knot_refine"])
-                        f_k = np.where(near, fk["transition"], fk["steady"])[on]
+                    if unc.ml_se_factor is not None:
+                        f_k = np.asarray(unc.ml_se_factor[k, :n])[on]
                         inside_u = np.abs(est - ref)[on] <= 2 * s_k[on] / f_k
                         row["within_2se_unscaled"] = float(np.mean(inside_u))
                         pooled["inside_unscaled"].append(inside_u)
@@ -2047,8 +2049,9 @@ def ml_force_csv(cfg, dyn, trials, after) -> str:
 
     One row per trial frame: trial name, time, the estimate per contact body and their
     total (N, along ``identify.ml_axis`` of the ground frame), the total's standard error
-    (empty where the data gave none), and the reference forces the trial carries (true or
-    measured, and their second reading; empty where absent).
+    (empty where the data gave none) and that SE before the scaling by the SE check
+    (``identify.ml_se_check``; the same where nothing was scaled), and the reference forces
+    the trial carries (true or measured, and their second reading; empty where absent).
     """
     import csv
     import io
@@ -2057,12 +2060,14 @@ def ml_force_csv(cfg, dyn, trials, after) -> str:
     bodies = list(cfg["model"]["contact_bodies"])
     f_a = after[3]
     tse = None if dyn.uncertainty is None else dyn.uncertainty.ml_total_se
+    fac = None if tse is None else dyn.uncertainty.ml_se_factor
     refs = ("true_force", "true_force_lowpass", "measured_force", "measured_force_raw")
     buf = io.StringIO()
     wr = csv.writer(buf, lineterminator="\n")
     wr.writerow(
         ["trial", "time_s", *(f"estimate_{b}_N" for b in bodies), "estimate_total_N"]
-        + ["estimate_total_se_N", *(f"{r}_total_N" for r in refs)]
+        + ["estimate_total_se_N", "estimate_total_se_unscaled_N"]
+        + [f"{r}_total_N" for r in refs]
     )
     for k, tr in enumerate(trials):
         n = len(tr["time"])
@@ -2072,6 +2077,8 @@ def ml_force_csv(cfg, dyn, trials, after) -> str:
             row = [tr["name"], f"{float(tr['time'][i]):.6f}"]
             row += [f"{v:.6g}" for v in est[i]] + [f"{est[i].sum():.6g}"]
             row.append("" if tse is None else f"{float(tse[k, i]):.6g}")
+            f = 1.0 if fac is None else float(fac[k, i])
+            row.append("" if tse is None else f"{float(tse[k, i]) / f:.6g}")
             row += [f"{ref[r][i]:.6g}" if r in ref else "" for r in refs]
             wr.writerow(row)
     return buf.getvalue()
@@ -2266,9 +2273,12 @@ def results_table(summary: dict) -> str:
             name = "xyz"[chk["axis"]]
             lines.append(
                 f"  SE check on the measured {name} force (estimated the same way): RMS error / "
-                "SE per trial "
+                "SE per trial, steady / near contact changes: "
                 + ", ".join(
-                    f"{r['ratio']:.2f}" if r["ratio"] is not None else "-" for r in chk["trials"]
+                    f"{r['ratio_steady']:.2f}/{r['ratio_transition']:.2f}"
+                    if r["ratio"] is not None
+                    else "-"
+                    for r in chk["trials"]
                 )
                 + ("; ML-force SEs scaled by max(1, ratio)" if chk["applied"] else "")
             )

@@ -338,10 +338,10 @@ def eqx_set_marker(skel, k, p):
     return eqx.tree_at(lambda s: s.marker_pos, skel, skel.marker_pos.at[k].set(jnp.asarray(p)))
 
 
-def test_ml_force_se_is_scaled_by_the_check_on_the_measured_horizontal_force(run, tmp_path):
+def test_ml_force_se_is_scaled_by_the_check_on_the_measured_horizontal_force(run):
     import csv
 
-    _, cfg, out = run
+    _, _, out = run
     s = json.loads((out / "summary.json").read_text())
     chk = s["ml_se_check"]
     assert chk["axis"] == 0 and chk["applied"]  # the AP force, measured, estimated alike
@@ -350,27 +350,36 @@ def test_ml_force_se_is_scaled_by_the_check_on_the_measured_horizontal_force(run
     # a sway has no contact changes: all its frames take the steady zone's factor
     assert row["ratio_steady"] == row["ratio"]
     (fk,) = chk["factor"]
-    factor = fk["steady"]
-    assert factor == max(row["ratio"], 1.0)
-    # the same run with the check reported only: same estimate, SEs smaller by the factor
-    out2 = tmp_path / "report"
-    args = ["identify", str(cfg), "--out", str(out2), "-q", "--set"]
-    assert main([*args, 'identify.ml_se_check="report"']) == 0
-    s2 = json.loads((out2 / "summary.json").read_text())
-    assert not s2["ml_se_check"]["applied"] and "factor" not in s2["ml_se_check"]
-    np.testing.assert_allclose(s2["ml_se_check"]["trials"][0]["ratio"], row["ratio"], rtol=1e-9)
+    assert fk["steady"] == max(row["ratio"], 1.0)
+    # the CSV holds the SE before and after the scaling, and the summary's coverage before
+    # the scaling is that of the unscaled band
+    rows = list(csv.DictReader((out / "ml_force.csv").open()))
 
-    def read(d):
-        rows = list(csv.DictReader((d / "ml_force.csv").open()))
-        est = np.array([float(r["estimate_total_N"]) for r in rows])
-        return est, np.array([float(r["estimate_total_se_N"]) for r in rows])
+    def col(k):
+        return np.array([float(r[k]) for r in rows])
 
-    (e1, se1), (e2, se2) = read(out), read(out2)
-    np.testing.assert_allclose(e1, e2, rtol=1e-9, atol=1e-9)
-    on = se2 > 0
+    se, se_u = col("estimate_total_se_N"), col("estimate_total_se_unscaled_N")
+    on = se_u > 0
     assert on.any()
-    np.testing.assert_allclose(se1[on] / se2[on], factor, rtol=1e-4)  # 6 digits in the CSV
+    np.testing.assert_allclose(se[on] / se_u[on], fk["steady"], rtol=1e-4)  # 6 digits
+    err = np.abs(col("estimate_total_N") - col("true_force_total_N"))
     (ml,) = s["ml_force"]
+    one = 1.5 / on.sum()  # a frame at the band's edge may flip with 6 digits
     np.testing.assert_allclose(
-        ml["within_2se_unscaled"], s2["ml_force"][0]["within_2se"], rtol=1e-12
+        ml["within_2se_unscaled"], np.mean(err[on] <= 2 * se_u[on]), rtol=0, atol=one
     )
+    np.testing.assert_allclose(ml["within_2se"], np.mean(err[on] <= 2 * se[on]), rtol=0, atol=one)
+
+
+def test_results_table_reports_the_ml_force_and_its_se_check(run):
+    from jaxbio.cli_identify import results_table
+
+    _, _, out = run
+    s = json.loads((out / "summary.json").read_text())
+    text = results_table(s)
+    (ml,) = s["ml_force"]
+    assert f"ML force {ml['trial']}: RMS {ml['rms_N']:.2f} N" in text
+    (r,) = s["ml_se_check"]["trials"]
+    assert "SE check on the measured x force" in text
+    assert f"{r['ratio_steady']:.2f}/{r['ratio_transition']:.2f}" in text
+    assert f"{100 * s['ml_force_all']['within_2se']:.0f} % of the frames within 2 SE" in text

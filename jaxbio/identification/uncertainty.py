@@ -59,6 +59,8 @@ class Uncertainty:
         cov: covariance matrix of the quantities.
         global_cov: covariance of the flattened shared parameters ``theta["body"]`` (the
             optimiser's coordinates, not the physical quantities), (n_g, n_g), or None.
+        ml_se_factor: factor (B, T) by which ``ml_se`` and ``ml_total_se`` were scaled after
+            the fit (an empirical check of the SEs), or None (not scaled).
     """
 
     names: list[str]
@@ -75,6 +77,7 @@ class Uncertainty:
     ml_total_se: np.ndarray | None = None
     cov: np.ndarray | None = None
     global_cov: np.ndarray | None = None
+    ml_se_factor: np.ndarray | None = None
 
     def table(self) -> list[dict]:
         """One dict per quantity: name, value, se, prior_sd, flagged."""
