@@ -2147,7 +2147,14 @@ def _plots(cfg, out, dyn, pm, summary, trials, batch, before, after, kin_sol):
             ax[k, 0].plot(t, est, label="estimated")
             if se is not None:
                 s = se[k, :n]
-                ax[k, 0].fill_between(t, est - 2 * s, est + 2 * s, alpha=0.3, label="2 SE")
+                fac = dyn.uncertainty.ml_se_factor
+                lab = "2 SE" if fac is None else "2 SE, scaled by the SE check"
+                ax[k, 0].fill_between(t, est - 2 * s, est + 2 * s, alpha=0.25, label=lab)
+                if fac is not None:
+                    s0 = s / fac[k, :n]
+                    ax[k, 0].fill_between(
+                        t, est - 2 * s0, est + 2 * s0, alpha=0.3, label="2 SE of the model"
+                    )
             for key, lab in (("true_force", "true"), ("measured_force", "measured")):
                 if key in tr:
                     ax[k, 0].plot(t, np.asarray(tr[key])[:, :, ml].sum(-1), "--", label=lab)

@@ -277,6 +277,8 @@ def test_identified_mjcf_carries_tilted_hinge_axes(tmp_path):
     assert src.read_text() == MINI
 
 
+# ~95 s: the registration itself runs by default in test_identification.py
+@pytest.mark.slow
 def test_markers_registered_on_the_trial_itself_before_ik(shared_data, tmp_path):
     """Misplaced model markers are moved back onto their segments by the registration."""
     import jax
