@@ -946,17 +946,6 @@ def identify_segments(cfg, skel, trials, say, progress=True):
 _CHECK_MIN_FRAMES = 20  # frames in contact that a zone of the SE check needs for a ratio
 
 
-def _near_contact_change(tr: dict, half_width: float) -> np.ndarray:
-    """Frames of a trial within ``half_width`` [s] of a contact change (bool, (T,))."""
-    from .identification import losses as L
-
-    t = np.asarray(tr["time"], dtype=np.float64)
-    ev = L.contact_events(tr)
-    if not ev.size or half_width <= 0:
-        return np.zeros(t.shape, bool)
-    return np.min(np.abs(t[:, None] - ev[None, :]), axis=1) <= half_width
-
-
 def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel):
     """Calibrate the ML force's SE on the measured horizontal component (the other axis).
 
@@ -984,12 +973,9 @@ def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel
     ax = 1 - ml
     name = "xyz"[ax]
     batch_c = dataclasses.replace(batch, ml_axis=ax, smooth_scale=None)
+    # the check's spline coefficients start at zero (not at the ML force's)
     tr0 = sol.theta["trial"]
-    zero = jax.tree.map(np.zeros_like, tr0)
-    th0 = {
-        "body": sol.theta["body"],
-        "trial": {k: (zero[k] if k == "ml_coef" else v) for k, v in tr0.items()},
-    }
+    th0 = {"body": sol.theta["body"], "trial": {**tr0, "ml": np.zeros_like(tr0["ml"])}}
     sol0 = eqx.tree_at(lambda s: s.theta, sol, th0)
     quiet = lambda m: say(f"SE check ({name}): {m}")  # noqa: E731
     sol_c = _refine_ml(cfg, sol0, pm, loss, batch_c, quiet, progress, opt, trials, base_skel)
@@ -1011,7 +997,7 @@ def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel
             on = np.zeros_like(on)
         err = f_c[k, :n] - meas[k, :n]
         z = np.where(on, err / np.where(on, s_k, 1.0), 0.0)
-        near = _near_contact_change(tr, hw)
+        near = L.near_contact_change(tr, tr["time"], hw)
         row = {
             "trial": tr["name"],
             "rms_N": _rms(err[on]) if on.any() else None,
@@ -1050,7 +1036,7 @@ def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel
             {"steady": max(r["ratio_steady"], 1.0), "transition": max(r["ratio_transition"], 1.0)}
             for r in rows
         ]
-    unc = dataclasses.replace(unc, term_scale={**unc.term_scale, "ml_se_check": check})
+    unc = dataclasses.replace(unc, ml_se_check=check)
     return eqx.tree_at(lambda s: s.uncertainty, sol, unc)
 
 
@@ -1719,15 +1705,12 @@ def _summarise(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials, before
             "flags": kin_sol.uncertainty.flags if kin_sol.uncertainty else [],
         }
     unc = dyn.uncertainty
-    check = None
     if unc is not None:
         out["estimates"] = unc.table()
         out["flags"] = list(unc.flags) + _prior_conflicts(out["estimates"], skel_k)
-        ts = dict(unc.term_scale)
-        check = ts.pop("ml_se_check", None)
-        out["term_scale"] = ts
-        if check is not None:
-            out["ml_se_check"] = check
+        out["term_scale"] = unc.term_scale
+        if unc.ml_se_check is not None:
+            out["ml_se_check"] = unc.ml_se_check
     # ML force: estimate vs measured (or true)
     if cfg["identify"]["estimate_ml"]:
         rows = []

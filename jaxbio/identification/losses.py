@@ -221,6 +221,19 @@ def contact_events(trial: dict) -> np.ndarray:
     return 0.5 * (t[ch] + t[ch + 1])
 
 
+def near_contact_change(trial: dict, times, half_width: float) -> np.ndarray:
+    """Which of ``times`` [s] lie within ``half_width`` [s] of a contact change of a trial.
+
+    Contact changes as :func:`contact_events` gives them; all False without changes or with
+    ``half_width <= 0``.
+    """
+    times = np.asarray(times, dtype=np.float64)
+    ev = contact_events(trial)
+    if not ev.size or half_width <= 0:
+        return np.zeros(times.shape, bool)
+    return np.min(np.abs(times[..., None] - ev), axis=-1) <= half_width
+
+
 def transition_knots(trials: Sequence[dict], basis, half_width: float) -> np.ndarray:
     """Which second-difference rows of the ML spline lie near a contact change, (B, K-2).
 
@@ -231,17 +244,13 @@ def transition_knots(trials: Sequence[dict], basis, half_width: float) -> np.nda
     basis = np.asarray(basis)
     B, _, K = basis.shape
     out = np.zeros((B, max(K - 2, 0)), int)
+    if K < 3:
+        return out
     for b, tr in enumerate(trials):
         t = np.asarray(tr["time"], dtype=np.float64)
-        ev = contact_events(tr)
-        if not ev.size or half_width <= 0:
-            continue
-        bb = basis[b, : len(t)]
-        for j in range(K - 2):
-            col = bb[:, j + 1]
-            if np.any(col > 0):
-                tc = t[int(np.argmax(col))]
-                out[b, j] = int(np.any(np.abs(ev - tc) <= half_width))
+        bb = basis[b, : len(t), 1 : K - 1]  # basis j+1 for row j
+        peak = t[np.argmax(bb, axis=0)]
+        out[b] = near_contact_change(tr, peak, half_width) & np.any(bb > 0, axis=0)
     return out
 
 

@@ -61,6 +61,7 @@ class Uncertainty:
             optimiser's coordinates, not the physical quantities), (n_g, n_g), or None.
         ml_se_factor: factor (B, T) by which ``ml_se`` and ``ml_total_se`` were scaled after
             the fit (an empirical check of the SEs), or None (not scaled).
+        ml_se_check: that check's report (per trial: error, SE and their ratio), or None.
     """
 
     names: list[str]
@@ -78,6 +79,7 @@ class Uncertainty:
     cov: np.ndarray | None = None
     global_cov: np.ndarray | None = None
     ml_se_factor: np.ndarray | None = None
+    ml_se_check: dict | None = None
 
     def table(self) -> list[dict]:
         """One dict per quantity: name, value, se, prior_sd, flagged."""
