@@ -764,6 +764,8 @@ def prepare_kinematics(cfg, skel, trials, say, q_init=None):
                 force, moment = _filter_loads(force, cop, moment, rate, fc)
             qd, qdd = pre.differentiate(skel, q, rate)
         d = dict(tr)
+        if "q" in tr and cfg["synthetic"]["enabled"]:
+            d["true_q"] = tr["q"]  # the generator's motion, for the truth's whole-body CoM
         d.update(q=q, qd=qd, qdd=qdd, force=force, cop=cop, moment=moment)
         if "true_force" in tr and fc > 0 and not true_kin:
             # the true force in the band the analysis keeps (the measured forces are low-passed
@@ -1325,8 +1327,28 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
     summary.update(
         _summarise(cfg, base, skel, truth, kin_sol, dyn, pm, batch, trials, before, after)
     )
+    wb_frames = None
+    if not pm.changes_kinematics:
+        t0 = time.time()
+        summary["whole_body"], wb_frames = _whole_body_report(
+            cfg, base, skel, truth, kin_sol, dyn, pm, batch, trials
+        )
+        wb = summary["whole_body"]["all"]
+        summary.setdefault("flags", []).extend(summary["whole_body"]["flags"])
+        say(
+            f"whole body: CoM moved {wb['com_change_mm']:.1f} mm RMS from the tables'"
+            + (
+                f", error vs truth {wb['com_error_mm']['tables']:.1f} -> "
+                f"{wb['com_error_mm']['identified']:.1f} mm"
+                if "com_error_mm" in wb
+                else ""
+            )
+            + f" ({time.time() - t0:.1f} s)"
+        )
     summary["elapsed_s"] = time.time() - t_start
-    _write_outputs(cfg, out, model_path, dyn, pm, summary, trials, batch, before, after, kin_sol)
+    _write_outputs(
+        cfg, out, model_path, dyn, pm, summary, trials, batch, before, after, kin_sol, wb_frames
+    )
     say(f"outputs written to {out} ({summary['elapsed_s']:.1f} s)")
     return summary
 
@@ -1819,7 +1841,10 @@ def _pooled_ml(rows, pooled) -> dict:
     return out
 
 
-def _prior_conflicts(estimates: list[dict], skel_prior, limit: float = 3.0) -> list[str]:
+_PRIOR_LIMIT = 3.0  # prior SDs beyond which an estimate is flagged as contradicting the tables
+
+
+def _prior_conflicts(estimates: list[dict], skel_prior, limit: float = _PRIOR_LIMIT) -> list[str]:
     """Flags for masses and CoM offsets more than ``limit`` prior SDs from their prior.
 
     The prior is the table value of ``skel_prior``; each row of ``estimates`` gains ``prior``
@@ -1864,14 +1889,7 @@ def _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg=None):
     mass_hat = np.asarray(dyn.skeleton.mass)
     # CoM in the table (reference) frame: the identified com is relative to the calibrated
     # body frame; add back the joint-centre shift of the body itself
-    d_k = np.zeros((base.nbody, 3))
-    if kin_sol is not None:
-        d_k = np.asarray(kin_sol.theta["body"]["joint"]) * 0.01
-        dk = np.zeros((base.nbody, 3))
-        dk[list(kin_sol_pm_bodies(kin_sol, base))] = d_k
-        d_k = dk
-    elif cfg is not None and cfg["synthetic"]["use_true_kinematics"]:
-        d_k = np.asarray(truth.com_ref) - np.asarray(truth.skeleton.com)
+    d_k = _joint_shift(base, truth, kin_sol, cfg)
     com_hat_ref = np.asarray(dyn.skeleton.com) + d_k  # R0 = identity for the shipped models
     mass = []
     for i, n in enumerate(names):
@@ -1950,6 +1968,220 @@ def _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg=None):
     return out
 
 
+def _joint_shift(base, truth, kin_sol, cfg=None) -> np.ndarray:
+    """Shift of each body's frame from the tables' to the calibrated model's (nbody, 3) [m]."""
+    d_k = np.zeros((base.nbody, 3))
+    if kin_sol is not None:
+        d_k[list(kin_sol_pm_bodies(kin_sol, base))] = (
+            np.asarray(kin_sol.theta["body"]["joint"]) * 0.01
+        )
+    elif cfg is not None and cfg["synthetic"]["use_true_kinematics"]:
+        d_k = np.asarray(truth.com_ref) - np.asarray(truth.skeleton.com)
+    return d_k
+
+
+def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials):
+    """The whole-body CoM and centroidal inertia over the trials' postures, per trial.
+
+    What the data determine where the single masses are not (see
+    :mod:`jaxbio.identification.whole_body`): the tables' and the identified model's values
+    on the analysed kinematics, the identified values' SE, and with a synthetic truth the
+    errors of both, in total (against the truth's CoM on the true motion) and from the segment
+    parameters alone (against the truth's masses, CoMs and inertias on the calibrated
+    geometry, so that both share the kinematics).
+
+    Returns:
+        (report for ``summary.json``, per trial a dict of the frames' CoMs [m]: ``time``,
+        ``tables``, ``identified``, ``se`` (or None) and ``true`` (or None)).
+    """
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from . import kinematics as K
+    from .identification.whole_body import whole_body, whole_body_prior_sd, whole_body_se
+
+    valid = np.asarray(batch.valid) > 0
+    c_t, I_t = (np.asarray(x) for x in jax.jit(whole_body)(skel_k, batch.motion))
+    c_h, I_h = (np.asarray(x) for x in jax.jit(whole_body)(dyn.skeleton, batch.motion))
+    unc = dyn.uncertainty
+    se_c = se_I = None
+    if unc is not None and unc.global_cov is not None:
+        se_c, se_I = whole_body_se(pm, skel_k, dyn.theta, unc.global_cov, batch.motion)
+    sd_c = whole_body_prior_sd(pm, skel_k, dyn.theta, batch.motion)[0]
+    ref = None
+    if truth is not None:
+        d_k = _joint_shift(base, truth, kin_sol, cfg)
+        dt = skel_k.dtype
+        on_geom = eqx.tree_at(
+            lambda s: (s.mass, s.com, s.inertia),
+            skel_k,
+            (
+                jnp.asarray(truth.mass, dt),
+                jnp.asarray(np.asarray(truth.com_ref) - d_k, dt),
+                jnp.asarray(truth.skeleton.inertia, dt),
+            ),
+        )
+        ref = [np.asarray(x) for x in jax.jit(whole_body)(on_geom, batch.motion)]
+        true_motion = jax.jit(jax.vmap(lambda q: K.centroidal_inertia(truth.skeleton, q)))
+
+    def zscore(d, sd):  # per axis, RMS over frames of the change in prior SDs
+        return [_rms(d[:, i] / np.maximum(sd[:, i], 1e-12)) for i in range(3)]
+
+    def mm(x):  # RMS over frames of a (n, 3) distance [mm]
+        return 1000 * _rms(np.linalg.norm(x, axis=-1))
+
+    def pct(a, b):  # RMS over frames of |a - b|_F / |b|_F [%]
+        return 100 * _rms(np.linalg.norm(a - b, axis=(-2, -1)) / np.linalg.norm(b, axis=(-2, -1)))
+
+    keys = ("ct", "ch", "cg", "ctrue", "It", "Ih", "Ig", "Itrue", "se", "seI", "sd")
+    rows, pool = [], {k: [] for k in keys}
+    iu = np.triu_indices(3)
+
+    def inside(err, se):  # fraction of the inertia's 6 entries x frames within 2 SE
+        return float(np.mean(np.abs(err[:, iu[0], iu[1]]) <= 2 * se[:, iu[0], iu[1]]))
+
+    frames = []
+    for k, tr in enumerate(trials):
+        v = valid[k]
+        frames.append(
+            {
+                "time": np.asarray(tr["time"])[np.flatnonzero(v)],
+                "tables": c_t[k][v],
+                "identified": c_h[k][v],
+                "se": None if se_c is None else se_c[k][v],
+                "true": None,
+            }
+        )
+        row = {
+            "trial": tr["name"],
+            "com_change_mm": mm(c_h[k][v] - c_t[k][v]),
+            "com_prior_sd_mm": [1000 * _rms(sd_c[k][v][:, i]) for i in range(3)],
+            "com_change_prior_z": zscore(c_h[k][v] - c_t[k][v], sd_c[k][v]),
+            "inertia_change_pct": pct(I_h[k][v], I_t[k][v]),
+        }
+        pool["sd"].append(sd_c[k][v])
+        if se_c is not None:
+            s = se_c[k][v]
+            row["com_se_mm"] = [1000 * _rms(s[:, i]) for i in range(3)]
+            row["inertia_se_pct"] = 100 * _rms(
+                np.linalg.norm(se_I[k][v], axis=(-2, -1)) / np.linalg.norm(I_h[k][v], axis=(-2, -1))
+            )
+            pool["se"].append(s)
+            pool["seI"].append(se_I[k][v])
+        pool["ct"].append(c_t[k][v])
+        pool["ch"].append(c_h[k][v])
+        pool["It"].append(I_t[k][v])
+        pool["Ih"].append(I_h[k][v])
+        if ref is not None:
+            cg, Ig = ref[0][k][v], ref[1][k][v]
+            row["com_error_segments_mm"] = {
+                "tables": mm(c_t[k][v] - cg),
+                "identified": mm(c_h[k][v] - cg),
+            }
+            row["inertia_error_segments_pct"] = {
+                "tables": pct(I_t[k][v], Ig),
+                "identified": pct(I_h[k][v], Ig),
+            }
+            if se_c is not None:
+                row["com_within_2se"] = float(np.mean(np.abs(c_h[k][v] - cg) <= 2 * se_c[k][v]))
+            pool["cg"].append(cg)
+            pool["Ig"].append(Ig)
+            if "true_q" in tr:
+                idx = np.flatnonzero(v)  # the batch's frames are the trial's, padded at the end
+                ctrue, Itrue = (np.asarray(x)[idx] for x in true_motion(jnp.asarray(tr["true_q"])))
+                row["com_error_mm"] = {
+                    "tables": mm(c_t[k][v] - ctrue),
+                    "identified": mm(c_h[k][v] - ctrue),
+                    "kinematics": mm(cg - ctrue),
+                }
+                row["inertia_error_pct"] = {
+                    "tables": pct(I_t[k][v], Itrue),
+                    "identified": pct(I_h[k][v], Itrue),
+                }
+                if se_c is not None:
+                    row["com_error_mm"]["within_2se"] = float(
+                        np.mean(np.abs(c_h[k][v] - ctrue) <= 2 * se_c[k][v])
+                    )
+                    row["inertia_error_pct"]["within_2se"] = inside(I_h[k][v] - Itrue, se_I[k][v])
+                pool["ctrue"].append(ctrue)
+                pool["Itrue"].append(Itrue)
+                frames[-1]["true"] = ctrue
+        rows.append(row)
+    cat = {k: np.concatenate(x) for k, x in pool.items() if x}
+    shift = cat["ch"] - cat["ct"]
+    allf = {
+        "com_change_mm": mm(shift),
+        "com_change_mean_mm": (1000 * shift.mean(0)).tolist(),
+        "com_prior_sd_mm": [1000 * _rms(cat["sd"][:, i]) for i in range(3)],
+        "com_change_prior_z": zscore(shift, cat["sd"]),
+        "inertia_change_pct": pct(cat["Ih"], cat["It"]),
+    }
+    flags = [
+        f"whole-body CoM: the identified model's lies {allf['com_change_mean_mm'][i]:+.0f} mm "
+        f"along {'xyz'[i]} from the tables' on average over the trials' postures, "
+        f"{allf['com_change_prior_z'][i]:.1f} prior SDs (SD {allf['com_prior_sd_mm'][i]:.1f} mm):"
+        " the data ask for a mass distribution that the tables' priors do not allow (check the "
+        "model and the kinematics for an error that the masses absorb)"
+        for i in range(3)
+        if allf["com_change_prior_z"][i] > _PRIOR_LIMIT
+    ]
+    if "se" in cat:
+        allf["com_se_mm"] = [1000 * _rms(cat["se"][:, i]) for i in range(3)]
+    if "cg" in cat:
+        allf["com_error_segments_mm"] = {
+            "tables": mm(cat["ct"] - cat["cg"]),
+            "identified": mm(cat["ch"] - cat["cg"]),
+            "identified_per_axis": [1000 * _rms((cat["ch"] - cat["cg"])[:, i]) for i in range(3)],
+        }
+        allf["inertia_error_segments_pct"] = {
+            "tables": pct(cat["It"], cat["Ig"]),
+            "identified": pct(cat["Ih"], cat["Ig"]),
+        }
+        if "se" in cat:
+            allf["com_within_2se"] = float(np.mean(np.abs(cat["ch"] - cat["cg"]) <= 2 * cat["se"]))
+    if "ctrue" in cat and len(pool["ctrue"]) == len(rows):
+        err = cat["ch"] - cat["ctrue"]
+        allf["com_error_mm"] = {
+            "tables": mm(cat["ct"] - cat["ctrue"]),
+            "identified": mm(cat["ch"] - cat["ctrue"]),
+            "identified_per_axis": [1000 * _rms(err[:, i]) for i in range(3)],
+            "identified_max": 1000 * float(np.max(np.linalg.norm(err, axis=-1))),
+            "kinematics": mm(cat["cg"] - cat["ctrue"]),
+        }
+        if "se" in cat:
+            allf["com_error_mm"]["within_2se"] = float(
+                np.mean(np.abs(cat["ch"] - cat["ctrue"]) <= 2 * cat["se"])
+            )
+        allf["inertia_error_pct"] = {
+            "tables": pct(cat["It"], cat["Itrue"]),
+            "identified": pct(cat["Ih"], cat["Itrue"]),
+        }
+        if "seI" in cat:
+            allf["inertia_error_pct"]["within_2se"] = inside(cat["Ih"] - cat["Itrue"], cat["seI"])
+    return {"trials": rows, "all": allf, "flags": flags}, frames
+
+
+def whole_body_csv(frames, names) -> str:
+    """CSV of the frames' whole-body CoM [m].
+
+    The tables' and the identified model's, the identified one's SE, and (synthetic data) the
+    truth's.
+    """
+    cols = ["trial", "time_s"]
+    for what in ("tables", "identified", "identified_se", "true"):
+        cols += [f"com_{what}_{a}_m" for a in "xyz"]
+    lines = [",".join(cols)]
+    for name, f in zip(names, frames, strict=True):
+        for i, t in enumerate(f["time"]):
+            row = [name, f"{t:.6f}"]
+            for key in ("tables", "identified", "se", "true"):
+                x = f[key]
+                row += ["" if x is None else f"{x[i, a]:.9g}" for a in range(3)]
+            lines.append(",".join(row))
+    return "\n".join(lines) + "\n"
+
+
 def _axis_errors(base, truth, kin_sol) -> list[dict]:
     """Angle of each tilted hinge's identified axis from the true one (and the table's)."""
     u = kin_sol.uncertainty if kin_sol is not None else None
@@ -1983,7 +2215,9 @@ def kin_sol_pm_bodies(kin_sol, base):
     return [i for i, p in enumerate(base.parent) if p >= 0]
 
 
-def _write_outputs(cfg, out, model_path, dyn, pm, summary, trials, batch, before, after, kin_sol):
+def _write_outputs(
+    cfg, out, model_path, dyn, pm, summary, trials, batch, before, after, kin_sol, wb_frames=None
+):
     out = Path(out)
     skel = dyn.skeleton
     if cfg["model"]["source"] == "mjcf":
@@ -2023,8 +2257,14 @@ def _write_outputs(cfg, out, model_path, dyn, pm, summary, trials, batch, before
     _atomic_write(out / "summary.json", json.dumps(_jsonable(summary), indent=1))
     if cfg["identify"]["estimate_ml"]:
         _atomic_write(out / "ml_force.csv", ml_force_csv(cfg, dyn, trials, after))
+    if wb_frames is not None:
+        _atomic_write(
+            out / "whole_body_com.csv", whole_body_csv(wb_frames, [t["name"] for t in trials])
+        )
     if cfg["output"]["plots"]:
         _plots(cfg, out, dyn, pm, summary, trials, batch, before, after, kin_sol)
+        if wb_frames is not None:
+            _whole_body_plot(out, wb_frames, [t["name"] for t in trials])
 
 
 def ml_force_csv(cfg, dyn, trials, after) -> str:
@@ -2167,6 +2407,41 @@ def _plots(cfg, out, dyn, pm, summary, trials, batch, before, after, kin_sol):
         save(fig, "parameters.png")
 
 
+def _whole_body_plot(out, frames, names):
+    """``whole_body_com.png``: per trial and axis, the whole-body CoM with its 2-SE band.
+
+    The error of the tables' and the identified model against the truth (synthetic), or the
+    identified model's shift from the tables (recorded data).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    B = len(frames)
+    fig, ax = plt.subplots(B, 3, figsize=(12, 2.2 * B), squeeze=False)
+    for k, (name, f) in enumerate(zip(names, frames, strict=True)):
+        t, ref = f["time"], f["true"] if f["true"] is not None else f["tables"]
+        for a in range(3):
+            d = 1000 * (f["identified"][:, a] - ref[:, a])
+            if f["true"] is not None:
+                ax[k, a].plot(t, 1000 * (f["tables"][:, a] - ref[:, a]), label="tables")
+            ax[k, a].plot(t, d, label="identified")
+            if f["se"] is not None:
+                s = 2000 * f["se"][:, a]
+                ax[k, a].fill_between(t, d - s, d + s, alpha=0.25, label="2 SE")
+            ax[k, a].axhline(0, color="k", lw=0.5)
+            what = "error vs truth" if f["true"] is not None else "identified - tables"
+            ax[k, a].set_title(f"{name}: whole-body CoM {'xyz'[a]}, {what} [mm]", fontsize=8)
+    ax[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=out, prefix=".whole_body_com.", suffix=".png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, Path(out) / "whole_body_com.png")
+
+
 # ---- command line -------------------------------------------------------------------------
 def _handler(args) -> int:
     t0 = time.perf_counter()
@@ -2297,6 +2572,33 @@ def results_table(summary: dict) -> str:
             lines.append(
                 f"hinge axis {r['joint']}: {r['error_deg']:.2f} deg from the truth{se} "
                 f"(table axis: {r['table_error_deg']:.2f} deg)"
+            )
+    wb = (summary.get("whole_body") or {}).get("all")
+    if wb:
+        se = (
+            " (SE x/y/z " + "/".join(f"{x:.1f}" for x in wb["com_se_mm"]) + " mm RMS)"
+            if "com_se_mm" in wb
+            else ""
+        )
+        lines.append(
+            f"whole-body CoM over the trials' postures: moved {wb['com_change_mm']:.1f} mm RMS "
+            f"from the tables'{se}; the tables' priors allow x/y/z "
+            + "/".join(f"{x:.1f}" for x in wb["com_prior_sd_mm"])
+            + f" mm (1 SD); centroidal inertia changed {wb['inertia_change_pct']:.1f} %"
+        )
+        e = wb.get("com_error_mm")
+        if e:
+            cov = (
+                f", {100 * e['within_2se']:.0f} % of frame components within 2 SE"
+                if "within_2se" in e
+                else ""
+            )
+            lines.append(
+                f"  whole-body CoM error vs the truth: tables {e['tables']:.1f} mm -> identified "
+                f"{e['identified']:.1f} mm RMS (max {e['identified_max']:.1f} mm{cov}; the true "
+                f"segments on the analysed kinematics: {e['kinematics']:.1f} mm); centroidal "
+                f"inertia {wb['inertia_error_pct']['tables']:.1f} % -> "
+                f"{wb['inertia_error_pct']['identified']:.1f} %"
             )
     if summary.get("flags"):
         lines.append(f"{len(summary['flags'])} flag(s):")

@@ -93,6 +93,48 @@ def center_of_mass(
     return seg, com
 
 
+def centroidal_inertia_from_poses(R, p, mass, com, inertia):
+    """Whole-body CoM and inertia about it, from body poses with any leading axes.
+
+    Args:
+        R: body axes in world, (..., nbody, 3, 3).
+        p: body origins [m], (..., nbody, 3).
+        mass: segment masses (nbody,) [kg].
+        com: segment CoMs in their body frames (nbody, 3) [m].
+        inertia: segment inertias about their CoMs in their body frames (nbody, 3, 3)
+            [kg m^2].
+
+    Returns:
+        (com (..., 3) [m], inertia (..., 3, 3) [kg m^2]) in world axes.
+    """
+    dt = p.dtype
+    m = jnp.asarray(mass, dt)
+    seg = p + jnp.einsum("...bij,bj->...bi", R, jnp.asarray(com, dt))
+    c = jnp.einsum("...bi,b->...i", seg, m) / m.sum()
+    r = seg - c[..., None, :]
+    rot = jnp.einsum("...bij,bjk,...blk->...il", R, jnp.asarray(inertia, dt), R)
+    rr = jnp.einsum("b,...bi,...bj->...ij", m, r, r)
+    eye = jnp.eye(3, dtype=dt)
+    return c, rot + jnp.trace(rr, axis1=-2, axis2=-1)[..., None, None] * eye - rr
+
+
+def centroidal_inertia(
+    skel: Skeleton, q: Float[Array, " nq"]
+) -> tuple[Float[Array, "3"], Float[Array, "3 3"]]:
+    """Whole-body centre of mass and the whole body's inertia about it, in world axes.
+
+    ``I_c = sum_i R_i J_i R_i^T + m_i (|r_i|^2 1 - r_i r_i^T)`` with ``r_i`` the segment CoM
+    less the whole-body CoM: the body's resistance to rotation in this posture (its angular
+    momentum about the CoM is ``I_c w`` when it turns rigidly at ``w``).
+
+    Returns:
+        (com (3,) [m], inertia (3, 3) [kg m^2]).
+    """
+    check_q(skel, q)
+    R, p = _tree.body_poses(skel, q)
+    return centroidal_inertia_from_poses(R, p, skel.mass, skel.com, skel.inertia)
+
+
 def center_of_mass_motion(
     skel: Skeleton,
     q: Float[Array, " nq"],

@@ -105,6 +105,33 @@ def test_identify_summary_reports_improvement_and_calibrated_ml_force(run):
     assert 1e-2 <= scale <= 1e3
 
 
+def test_whole_body_com_is_what_the_identification_gets_right(run):
+    """The single masses stay near the tables (mass moved across a joint is invisible to the
+    CoM), but the whole-body CoM over the trial's postures comes close to the truth's, and its
+    SE covers the error."""
+    _, _, out = run
+    s = json.loads((out / "summary.json").read_text())
+    (row,) = s["whole_body"]["trials"]
+    assert row["trial"] == "sway"
+    e, eg = row["com_error_mm"], row["com_error_segments_mm"]
+    assert e["identified"] < 0.3 * e["tables"]
+    assert eg["identified"] < 0.5 * eg["tables"]
+    assert e["within_2se"] >= 0.8
+    assert all(0 < x < 20 for x in row["com_se_mm"])
+    ie = row["inertia_error_pct"]
+    assert ie["identified"] < ie["tables"]
+    # one trial: the pooled figures are the trial's
+    a = s["whole_body"]["all"]
+    assert a["com_error_mm"]["identified"] == pytest.approx(e["identified"], rel=1e-12)
+    # RMS of the distance = root sum of the axes' RMS
+    assert np.linalg.norm(a["com_error_mm"]["identified_per_axis"]) == pytest.approx(
+        e["identified"], rel=1e-9
+    )
+    from jaxbio.cli_identify import results_table
+
+    assert "whole-body CoM error vs the truth: tables" in results_table(s)
+
+
 def test_ml_force_csv_holds_the_estimate_that_the_summary_scores(run):
     import csv
 

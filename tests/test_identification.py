@@ -20,6 +20,11 @@ from jaxbio.identification import params as PM  # noqa: E402
 from jaxbio.identification import synthetic as S  # noqa: E402
 from jaxbio.identification.fit import LevenbergMarquardt, fit  # noqa: E402
 from jaxbio.identification.fit import jit as fjit  # noqa: E402
+from jaxbio.identification.whole_body import (  # noqa: E402
+    whole_body,
+    whole_body_prior_sd,
+    whole_body_se,
+)
 
 # a small 3D biped: free pelvis, trunk (2 hinges), legs (hip 2, knee 1, ankle 1)
 MINI = """
@@ -786,6 +791,79 @@ def test_mass_transfer_across_a_joint_is_invisible_to_linear_momentum(mini):
     # mass changes it by ~0.2 N m in this motion, against moments of ~100 N m
     dn = np.max(np.abs(np.asarray(r1[:, 3:] - r0[:, 3:])))
     assert 0.05 < dn < 0.01 * np.max(np.abs(np.asarray(r0[:, 3:])))
+    # what the data determine: the whole-body CoM in every posture (unchanged), and the
+    # centroidal inertia, which the inertias scaled with mass change, by well under 1 %
+    mo = jax.vmap(lambda a, b, c: L.body_motion(mini, a, b, c))(
+        jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)
+    )
+    (c0, I0), (c1, I1) = whole_body(mini, mo), whole_body(moved, mo)
+    np.testing.assert_allclose(c1, com0, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(c0, com0, rtol=0, atol=1e-13)
+    norm = lambda x: np.linalg.norm(np.asarray(x), axis=(1, 2))  # noqa: E731
+    dI = norm(I1 - I0) / norm(I0)
+    assert 1e-5 < dI.max() < 1e-2, dI.max()
+
+
+def test_whole_body_se_is_the_delta_method_of_finite_differences(mini):
+    rng = np.random.default_rng(5)
+    _, q, qd, qdd = _random_state(mini, rng, 6)
+    mo = jax.vmap(lambda a, b, c: L.body_motion(mini, a, b, c))(
+        jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)
+    )
+    heavy = [n for n, m in zip(mini.body_names, np.asarray(mini.mass), strict=True) if m > 1.0]
+    pm = PM.param_map(mini, masses=heavy, com=heavy, ntrial=1)
+    th = pm.init(mini)
+    g0, unravel = ravel_pytree(th["body"])
+    g = g0 + 0.1 * rng.standard_normal(g0.size)  # away from the tables
+    th = {"body": unravel(g), "trial": th["trial"]}
+    A = rng.standard_normal((g.size, g.size))
+    cov = 1e-3 * A @ A.T
+    se_c, se_I = whole_body_se(pm, mini, th, cov, mo)
+    assert se_c.shape == (6, 3) and se_I.shape == (6, 3, 3)
+    # the batch form is the engine's centroidal_inertia frame by frame
+    c, inertia = whole_body(mini, mo)
+    for k in range(6):
+        c_k, I_k = jaxbio.centroidal_inertia(mini, jnp.asarray(q[k]))
+        np.testing.assert_allclose(c[k], c_k, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(inertia[k], I_k, rtol=1e-12, atol=1e-14)
+
+    def f(gv):
+        sk = pm.to_skeleton({"body": unravel(gv), "trial": th["trial"]}, mini)
+        c, inertia = whole_body(sk, mo)
+        return np.concatenate([np.ravel(c), np.ravel(inertia)])
+
+    h = 1e-6
+    eye = np.eye(g.size)
+    G = np.stack([(f(g + h * eye[i]) - f(g - h * eye[i])) / (2 * h) for i in range(g.size)], 1)
+    ref = np.sqrt(np.einsum("ai,ij,aj->a", G, cov, G))
+    got = np.concatenate([se_c.ravel(), se_I.ravel()])
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-12)
+    assert np.all(se_c > 0)
+    with pytest.raises(ValueError, match="global_cov"):
+        whole_body_se(pm, mini, th, cov[1:, 1:], mo)
+    pm_j = PM.param_map(mini, joint_centres=True, ntrial=1)
+    with pytest.raises(ValueError, match="param_map"):
+        whole_body_se(pm_j, mini, pm_j.init(mini), np.eye(3), mo)
+
+
+def test_whole_body_prior_sd_of_one_free_com_is_its_mass_share(mini):
+    """One free CoM offset with prior SD s moves the whole-body CoM by (m_b / M) s along every
+    world axis, whatever the posture (the body's axes are orthonormal)."""
+    rng = np.random.default_rng(8)
+    _, q, qd, qdd = _random_state(mini, rng, 5)
+    mo = jax.vmap(lambda a, b, c: L.body_motion(mini, a, b, c))(
+        jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)
+    )
+    b = mini.body_index("r_thigh")
+    pm = PM.param_map(mini, masses=False, com=["r_thigh"], com_sd=0.02, ntrial=1)
+    sd_c, sd_I = whole_body_prior_sd(pm, mini, pm.init(mini), mo)
+    m = np.asarray(mini.mass)
+    np.testing.assert_allclose(sd_c, np.full((5, 3), m[b] * 0.02 / m.sum()), rtol=1e-10)
+    assert np.all(np.isfinite(sd_I)) and sd_I.max() > 0
+    # with the masses free too (total fixed), the prior lets the CoM move further
+    pm2 = PM.param_map(mini, com=["r_thigh"], com_sd=0.02, ntrial=1)
+    sd2, _ = whole_body_prior_sd(pm2, mini, pm2.init(mini), mo)
+    assert np.all(sd2 > sd_c)
 
 
 def test_identification_programs_are_traced_at_full_precision():

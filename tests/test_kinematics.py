@@ -393,3 +393,30 @@ def test_center_of_mass_motion_matches_mujoco_and_finite_differences(mix):
     # without accelerations, none is returned
     c, v, a = jaxbio.center_of_mass_motion(skel, *map(jnp.asarray, states[0][:2]))
     assert a is None and v.shape == (3,)
+
+
+def test_centroidal_inertia_matches_mujoco_angular_momentum():
+    """With the joints still and the root turning at w, MuJoCo's angular momentum of the tree
+    about its CoM (``subtree_angmom``) is ``I_c w``: three directions give all of ``I_c``."""
+    start = MIX_XML.index('    <body name="door"')
+    end = MIX_XML.index("    </body>\n", start) + len("    </body>\n")
+    m = mujoco.MjModel.from_xml_string(MIX_XML[:start] + MIX_XML[end:])  # one tree, free root
+    skel = jaxbio.load_mjcf(m)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        q, _, _ = random_state(m, rng)
+        c, Ic = jax.jit(jaxbio.centroidal_inertia)(skel, jnp.asarray(q))
+        d.qpos[:] = q
+        H, W = [], []
+        for j in range(3):
+            d.qvel[:] = 0.0
+            d.qvel[3 + j] = 1.0  # the free joint's angular velocity, in the root's frame
+            mujoco.mj_forward(m, d)
+            mujoco.mj_subtreeVel(m, d)
+            H.append(d.subtree_angmom[1].copy())
+            W.append(d.xmat[1].reshape(3, 3)[:, j])
+        np.testing.assert_allclose(c, d.subtree_com[1], rtol=0, atol=1e-13)
+        ref = np.stack(H, 1) @ np.linalg.inv(np.stack(W, 1))  # H = I_c W
+        assert rel_err(Ic, ref) < 1e-12, rel_err(Ic, ref)
+        np.testing.assert_allclose(Ic, np.swapaxes(Ic, 0, 1), rtol=0, atol=1e-14)

@@ -9,7 +9,7 @@ uncertainty.
 """
 
 from . import ik
-from .evidence import smoothing_evidence
+from .evidence import select_smoothing, smoothing_evidence
 from .fit import RESULTS, AdamLBFGS, LevenbergMarquardt, Solution, fit
 from .losses import (
     AbstractTerm,
@@ -35,7 +35,8 @@ from .losses import (
 )
 from .params import ParamMap, TrialParams, param_map
 from .registration import register_markers
-from .uncertainty import Uncertainty, gauss_newton
+from .uncertainty import Uncertainty, gauss_newton, two_step_trial_cov
+from .whole_body import whole_body, whole_body_prior_sd, whole_body_se
 
 __all__ = [
     "RESULTS",
@@ -69,6 +70,11 @@ __all__ = [
     "prewhiten",
     "register_markers",
     "segment_com",
+    "select_smoothing",
     "smoothing_evidence",
+    "two_step_trial_cov",
+    "whole_body",
+    "whole_body_prior_sd",
+    "whole_body_se",
     "with_motion",
 ]
