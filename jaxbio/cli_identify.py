@@ -2008,7 +2008,7 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
     se_c = se_I = None
     if unc is not None and unc.global_cov is not None:
         se_c, se_I = whole_body_se(pm, skel_k, dyn.theta, unc.global_cov, batch.motion)
-    sd_c = whole_body_prior_sd(pm, skel_k, dyn.theta, batch.motion)[0]
+    sd_c, sd_I = whole_body_prior_sd(pm, skel_k, dyn.theta, batch.motion)
     ref = None
     if truth is not None:
         d_k = _joint_shift(base, truth, kin_sol, cfg)
@@ -2028,13 +2028,16 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
     def zscore(d, sd):  # per axis, RMS over frames of the change in prior SDs
         return [_rms(d[:, i] / np.maximum(sd[:, i], 1e-12)) for i in range(3)]
 
+    def rel(sd, ref):  # RMS over frames of |sd|_F / |ref|_F [%]
+        return 100 * _rms(np.linalg.norm(sd, axis=(-2, -1)) / np.linalg.norm(ref, axis=(-2, -1)))
+
     def mm(x):  # RMS over frames of a (n, 3) distance [mm]
         return 1000 * _rms(np.linalg.norm(x, axis=-1))
 
     def pct(a, b):  # RMS over frames of |a - b|_F / |b|_F [%]
         return 100 * _rms(np.linalg.norm(a - b, axis=(-2, -1)) / np.linalg.norm(b, axis=(-2, -1)))
 
-    keys = ("ct", "ch", "cg", "ctrue", "It", "Ih", "Ig", "Itrue", "se", "seI", "sd")
+    keys = ("ct", "ch", "cg", "ctrue", "It", "Ih", "Ig", "Itrue", "se", "seI", "sd", "sdI")
     rows, pool = [], {k: [] for k in keys}
     iu = np.triu_indices(3)
 
@@ -2059,8 +2062,10 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
             "com_prior_sd_mm": [1000 * _rms(sd_c[k][v][:, i]) for i in range(3)],
             "com_change_prior_z": zscore(c_h[k][v] - c_t[k][v], sd_c[k][v]),
             "inertia_change_pct": pct(I_h[k][v], I_t[k][v]),
+            "inertia_prior_sd_pct": rel(sd_I[k][v], I_t[k][v]),
         }
         pool["sd"].append(sd_c[k][v])
+        pool["sdI"].append(sd_I[k][v])
         if se_c is not None:
             s = se_c[k][v]
             row["com_se_mm"] = [1000 * _rms(s[:, i]) for i in range(3)]
@@ -2116,7 +2121,12 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
         "com_prior_sd_mm": [1000 * _rms(cat["sd"][:, i]) for i in range(3)],
         "com_change_prior_z": zscore(shift, cat["sd"]),
         "inertia_change_pct": pct(cat["Ih"], cat["It"]),
+        "inertia_prior_sd_pct": rel(cat["sdI"], cat["It"]),
     }
+    dI = np.linalg.norm(cat["Ih"] - cat["It"], axis=(-2, -1))
+    allf["inertia_change_prior_z"] = _rms(
+        dI / np.maximum(np.linalg.norm(cat["sdI"], axis=(-2, -1)), 1e-12)
+    )
     flags = [
         f"whole-body CoM: the identified model's lies {allf['com_change_mean_mm'][i]:+.0f} mm "
         f"along {'xyz'[i]} from the tables' on average over the trials' postures, "
@@ -2126,6 +2136,13 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
         for i in range(3)
         if allf["com_change_prior_z"][i] > _PRIOR_LIMIT
     ]
+    if allf["inertia_change_prior_z"] > _PRIOR_LIMIT:
+        flags.append(
+            f"whole-body inertia about the CoM: the identified model's differs from the tables' "
+            f"by {allf['inertia_change_pct']:.0f} % over the trials' postures, "
+            f"{allf['inertia_change_prior_z']:.1f} prior SDs (SD {allf['inertia_prior_sd_pct']:.1f}"
+            " %): more than the tables' priors allow (check the model and the kinematics)"
+        )
     if "se" in cat:
         allf["com_se_mm"] = [1000 * _rms(cat["se"][:, i]) for i in range(3)]
     if "cg" in cat:
@@ -2584,7 +2601,8 @@ def results_table(summary: dict) -> str:
             f"whole-body CoM over the trials' postures: moved {wb['com_change_mm']:.1f} mm RMS "
             f"from the tables'{se}; the tables' priors allow x/y/z "
             + "/".join(f"{x:.1f}" for x in wb["com_prior_sd_mm"])
-            + f" mm (1 SD); centroidal inertia changed {wb['inertia_change_pct']:.1f} %"
+            + f" mm (1 SD); centroidal inertia changed {wb['inertia_change_pct']:.1f} % "
+            f"(prior SD {wb['inertia_prior_sd_pct']:.1f} %)"
         )
         e = wb.get("com_error_mm")
         if e:

@@ -120,6 +120,10 @@ def test_whole_body_com_is_what_the_identification_gets_right(run):
     assert all(0 < x < 20 for x in row["com_se_mm"])
     ie = row["inertia_error_pct"]
     assert ie["identified"] < ie["tables"]
+    # the truth differs from the tables within the priors: the move is a few prior SDs at most
+    # and nothing is flagged
+    assert all(0 < z < 3 for z in row["com_change_prior_z"])
+    assert 0 < row["inertia_prior_sd_pct"] and s["whole_body"]["flags"] == []
     # one trial: the pooled figures are the trial's
     a = s["whole_body"]["all"]
     assert a["com_error_mm"]["identified"] == pytest.approx(e["identified"], rel=1e-12)

@@ -807,7 +807,7 @@ def test_mass_transfer_across_a_joint_is_invisible_to_linear_momentum(mini):
 def test_whole_body_se_is_the_delta_method_of_finite_differences(mini):
     rng = np.random.default_rng(5)
     _, q, qd, qdd = _random_state(mini, rng, 6)
-    mo = jax.vmap(lambda a, b, c: L.body_motion(mini, a, b, c))(
+    mo = jax.jit(jax.vmap(lambda a, b, c: L.body_motion(mini, a, b, c)))(
         jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)
     )
     heavy = [n for n, m in zip(mini.body_names, np.asarray(mini.mass), strict=True) if m > 1.0]
@@ -822,19 +822,20 @@ def test_whole_body_se_is_the_delta_method_of_finite_differences(mini):
     assert se_c.shape == (6, 3) and se_I.shape == (6, 3, 3)
     # the batch form is the engine's centroidal_inertia frame by frame
     c, inertia = whole_body(mini, mo)
-    for k in range(6):
-        c_k, I_k = jaxbio.centroidal_inertia(mini, jnp.asarray(q[k]))
-        np.testing.assert_allclose(c[k], c_k, rtol=0, atol=1e-13)
-        np.testing.assert_allclose(inertia[k], I_k, rtol=1e-12, atol=1e-14)
+    c_q, I_q = jax.jit(jax.vmap(lambda x: jaxbio.centroidal_inertia(mini, x)))(jnp.asarray(q))
+    np.testing.assert_allclose(c, c_q, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(inertia, I_q, rtol=1e-12, atol=1e-14)
 
+    @jax.jit
+    @jax.vmap
     def f(gv):
         sk = pm.to_skeleton({"body": unravel(gv), "trial": th["trial"]}, mini)
         c, inertia = whole_body(sk, mo)
-        return np.concatenate([np.ravel(c), np.ravel(inertia)])
+        return jnp.concatenate([jnp.ravel(c), jnp.ravel(inertia)])
 
     h = 1e-6
-    eye = np.eye(g.size)
-    G = np.stack([(f(g + h * eye[i]) - f(g - h * eye[i])) / (2 * h) for i in range(g.size)], 1)
+    steps = h * np.eye(g.size)
+    G = np.asarray(f(g + steps) - f(g - steps)).T / (2 * h)
     ref = np.sqrt(np.einsum("ai,ij,aj->a", G, cov, G))
     got = np.concatenate([se_c.ravel(), se_I.ravel()])
     np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-12)
@@ -851,7 +852,7 @@ def test_whole_body_prior_sd_of_one_free_com_is_its_mass_share(mini):
     world axis, whatever the posture (the body's axes are orthonormal)."""
     rng = np.random.default_rng(8)
     _, q, qd, qdd = _random_state(mini, rng, 5)
-    mo = jax.vmap(lambda a, b, c: L.body_motion(mini, a, b, c))(
+    mo = jax.jit(jax.vmap(lambda a, b, c: L.body_motion(mini, a, b, c)))(
         jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)
     )
     b = mini.body_index("r_thigh")

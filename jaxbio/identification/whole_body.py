@@ -118,7 +118,7 @@ def whole_body_prior_sd(
                 {"body": unravel(g), "trial": theta["trial"]}, base_skel
             )
 
-        Jp = np.asarray(jax.jacfwd(r)(g0), float)
+        Jp = np.asarray(jax.jit(jax.jacfwd(r))(g0), float)
         return np.linalg.pinv(Jp.T @ Jp, hermitian=True)
 
     return _propagate(param_map, base_skel, theta, prior_cov, motion, "whole_body_prior_sd")
