@@ -1328,7 +1328,9 @@ def run(cfg: dict, out: Path, *, base_dir: Path, say=print, progress: bool = Tru
         _summarise(cfg, base, skel, truth, kin_sol, dyn, pm, batch, trials, before, after)
     )
     wb_frames = None
-    if not pm.changes_kinematics:
+    if pm.changes_kinematics or dyn.status == "diverged":
+        say("whole body: not evaluated (the segment fit diverged or changed the kinematics)")
+    else:
         t0 = time.time()
         summary["whole_body"], wb_frames = _whole_body_report(
             cfg, base, skel, truth, kin_sol, dyn, pm, batch, trials
@@ -2008,6 +2010,8 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
     se_c = se_I = None
     if unc is not None and unc.global_cov is not None:
         se_c, se_I = whole_body_se(pm, skel_k, dyn.theta, unc.global_cov, batch.motion)
+        if not (np.all(np.isfinite(se_c)) and np.all(np.isfinite(se_I))):
+            se_c = se_I = None  # a covariance that is not finite gives no SE (and no coverage)
     sd_c, sd_I = whole_body_prior_sd(pm, skel_k, dyn.theta, batch.motion)
     ref = None
     if truth is not None:
