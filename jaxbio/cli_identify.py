@@ -1982,15 +1982,111 @@ def _joint_shift(base, truth, kin_sol, cfg=None) -> np.ndarray:
     return d_k
 
 
+def _whole_body_stats(d: dict) -> dict:
+    """The whole-body figures of one set of frames (a trial, or all trials together).
+
+    ``d`` holds arrays over the frames: ``ct``/``ch`` the tables' and the identified CoM
+    (n, 3) [m], ``It``/``Ih`` their centroidal inertias (n, 3, 3), ``sd``/``sdI`` the prior
+    SDs of the identified ones, and optionally ``se``/``seI`` their SEs, ``cg``/``Ig`` the
+    truth's segments on the analysed kinematics and ``ctrue``/``Itrue`` the truth on the true
+    motion.
+    """
+    iu = np.triu_indices(3)
+
+    def fro(x):
+        return np.linalg.norm(x, axis=(-2, -1))
+
+    def mm(x):  # RMS over frames of a distance [mm]
+        return 1000 * _rms(np.linalg.norm(x, axis=-1))
+
+    def axes_mm(x):  # per axis, RMS over frames [mm]
+        return [1000 * _rms(x[:, i]) for i in range(3)]
+
+    def pct(a, b):  # RMS over frames of |a - b|_F / |b|_F [%]
+        return 100 * _rms(fro(a - b) / fro(b))
+
+    def within(err, se):  # fraction of frame components within 2 SE
+        return float(np.mean(np.abs(err) <= 2 * se))
+
+    shift = d["ch"] - d["ct"]
+    out = {
+        "com_change_mm": mm(shift),
+        "com_change_mean_mm": (1000 * shift.mean(0)).tolist(),
+        "com_prior_sd_mm": axes_mm(d["sd"]),
+        "com_change_prior_z": [
+            _rms(shift[:, i] / np.maximum(d["sd"][:, i], 1e-12)) for i in range(3)
+        ],
+        "inertia_change_pct": pct(d["Ih"], d["It"]),
+        "inertia_prior_sd_pct": 100 * _rms(fro(d["sdI"]) / fro(d["It"])),
+        "inertia_change_prior_z": _rms(fro(d["Ih"] - d["It"]) / np.maximum(fro(d["sdI"]), 1e-12)),
+    }
+    se = "se" in d
+    if se:
+        out["com_se_mm"] = axes_mm(d["se"])
+        out["inertia_se_pct"] = 100 * _rms(fro(d["seI"]) / fro(d["Ih"]))
+    if "cg" in d:
+        out["com_error_segments_mm"] = {
+            "tables": mm(d["ct"] - d["cg"]),
+            "identified": mm(d["ch"] - d["cg"]),
+            "identified_per_axis": axes_mm(d["ch"] - d["cg"]),
+        }
+        out["inertia_error_segments_pct"] = {
+            "tables": pct(d["It"], d["Ig"]),
+            "identified": pct(d["Ih"], d["Ig"]),
+        }
+        if se:
+            out["com_within_2se"] = within(d["ch"] - d["cg"], d["se"])
+    if "ctrue" in d:
+        err = d["ch"] - d["ctrue"]
+        out["com_error_mm"] = {
+            "tables": mm(d["ct"] - d["ctrue"]),
+            "identified": mm(err),
+            "identified_per_axis": axes_mm(err),
+            "identified_max": 1000 * float(np.max(np.linalg.norm(err, axis=-1))),
+            "kinematics": mm(d["cg"] - d["ctrue"]),
+        }
+        out["inertia_error_pct"] = {
+            "tables": pct(d["It"], d["Itrue"]),
+            "identified": pct(d["Ih"], d["Itrue"]),
+        }
+        if se:
+            out["com_error_mm"]["within_2se"] = within(err, d["se"])
+            # the inertia's 6 distinct entries
+            e_I = (d["Ih"] - d["Itrue"])[:, iu[0], iu[1]]
+            out["inertia_error_pct"]["within_2se"] = within(e_I, d["seI"][:, iu[0], iu[1]])
+    return out
+
+
+def _whole_body_flags(a: dict) -> list[str]:
+    """Flags for a whole-body CoM axis or centroidal inertia beyond ``_PRIOR_LIMIT`` prior SDs."""
+    flags = [
+        f"whole-body CoM: the identified model's lies {a['com_change_mean_mm'][i]:+.0f} mm "
+        f"along {'xyz'[i]} from the tables' on average over the trials' postures, "
+        f"{a['com_change_prior_z'][i]:.1f} prior SDs (SD {a['com_prior_sd_mm'][i]:.1f} mm):"
+        " the data ask for a mass distribution that the tables' priors do not allow (check the "
+        "model and the kinematics for an error that the masses absorb)"
+        for i in range(3)
+        if a["com_change_prior_z"][i] > _PRIOR_LIMIT
+    ]
+    if a["inertia_change_prior_z"] > _PRIOR_LIMIT:
+        flags.append(
+            f"whole-body inertia about the CoM: the identified model's differs from the tables' "
+            f"by {a['inertia_change_pct']:.0f} % over the trials' postures, "
+            f"{a['inertia_change_prior_z']:.1f} prior SDs (SD {a['inertia_prior_sd_pct']:.1f}"
+            " %): more than the tables' priors allow (check the model and the kinematics)"
+        )
+    return flags
+
+
 def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials):
     """The whole-body CoM and centroidal inertia over the trials' postures, per trial.
 
     What the data determine where the single masses are not (see
     :mod:`jaxbio.identification.whole_body`): the tables' and the identified model's values
-    on the analysed kinematics, the identified values' SE, and with a synthetic truth the
-    errors of both, in total (against the truth's CoM on the true motion) and from the segment
-    parameters alone (against the truth's masses, CoMs and inertias on the calibrated
-    geometry, so that both share the kinematics).
+    on the analysed kinematics, the identified values' SE and prior SD, and with a synthetic
+    truth the errors of both, in total (against the truth's CoM on the true motion) and from
+    the segment parameters alone (against the truth's masses, CoMs and inertias on the
+    calibrated geometry, so that both share the kinematics).
 
     Returns:
         (report for ``summary.json``, per trial a dict of the frames' CoMs [m]: ``time``,
@@ -2001,19 +2097,27 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
     import jax.numpy as jnp
 
     from . import kinematics as K
-    from .identification.whole_body import whole_body, whole_body_prior_sd, whole_body_se
+    from .identification.whole_body import (
+        prior_cov,
+        propagate_sd,
+        whole_body,
+        whole_body_jacobian,
+    )
 
-    valid = np.asarray(batch.valid) > 0
-    c_t, I_t = (np.asarray(x) for x in jax.jit(whole_body)(skel_k, batch.motion))
-    c_h, I_h = (np.asarray(x) for x in jax.jit(whole_body)(dyn.skeleton, batch.motion))
+    wb = jax.jit(whole_body)
+    per = {}  # name -> (B, T, ...) arrays
+    per["ct"], per["It"] = (np.asarray(x) for x in wb(skel_k, batch.motion))
+    per["ch"], per["Ih"] = (np.asarray(x) for x in wb(dyn.skeleton, batch.motion))
+    # one Jacobian for the SE and the prior SD
+    Jc, JI = whole_body_jacobian(pm, skel_k, dyn.theta, batch.motion)
+    C0 = prior_cov(pm, skel_k, dyn.theta)
+    per["sd"], per["sdI"] = propagate_sd(Jc, C0), propagate_sd(JI, C0)
     unc = dyn.uncertainty
-    se_c = se_I = None
     if unc is not None and unc.global_cov is not None:
-        se_c, se_I = whole_body_se(pm, skel_k, dyn.theta, unc.global_cov, batch.motion)
-        if not (np.all(np.isfinite(se_c)) and np.all(np.isfinite(se_I))):
-            se_c = se_I = None  # a covariance that is not finite gives no SE (and no coverage)
-    sd_c, sd_I = whole_body_prior_sd(pm, skel_k, dyn.theta, batch.motion)
-    ref = None
+        se_c, se_I = (propagate_sd(J, unc.global_cov, name="global_cov") for J in (Jc, JI))
+        if np.all(np.isfinite(se_c)) and np.all(np.isfinite(se_I)):
+            per["se"], per["seI"] = se_c, se_I  # a covariance not finite gives no SE
+    true_motion = None
     if truth is not None:
         d_k = _joint_shift(base, truth, kin_sol, cfg)
         dt = skel_k.dtype
@@ -2026,161 +2130,31 @@ def _whole_body_report(cfg, base, skel_k, truth, kin_sol, dyn, pm, batch, trials
                 jnp.asarray(truth.skeleton.inertia, dt),
             ),
         )
-        ref = [np.asarray(x) for x in jax.jit(whole_body)(on_geom, batch.motion)]
-        true_motion = jax.jit(jax.vmap(lambda q: K.centroidal_inertia(truth.skeleton, q)))
-
-    def zscore(d, sd):  # per axis, RMS over frames of the change in prior SDs
-        return [_rms(d[:, i] / np.maximum(sd[:, i], 1e-12)) for i in range(3)]
-
-    def rel(sd, ref):  # RMS over frames of |sd|_F / |ref|_F [%]
-        return 100 * _rms(np.linalg.norm(sd, axis=(-2, -1)) / np.linalg.norm(ref, axis=(-2, -1)))
-
-    def mm(x):  # RMS over frames of a (n, 3) distance [mm]
-        return 1000 * _rms(np.linalg.norm(x, axis=-1))
-
-    def pct(a, b):  # RMS over frames of |a - b|_F / |b|_F [%]
-        return 100 * _rms(np.linalg.norm(a - b, axis=(-2, -1)) / np.linalg.norm(b, axis=(-2, -1)))
-
-    keys = ("ct", "ch", "cg", "ctrue", "It", "Ih", "Ig", "Itrue", "se", "seI", "sd", "sdI")
-    rows, pool = [], {k: [] for k in keys}
-    iu = np.triu_indices(3)
-
-    def inside(err, se):  # fraction of the inertia's 6 entries x frames within 2 SE
-        return float(np.mean(np.abs(err[:, iu[0], iu[1]]) <= 2 * se[:, iu[0], iu[1]]))
-
-    frames = []
+        per["cg"], per["Ig"] = (np.asarray(x) for x in wb(on_geom, batch.motion))
+        if all("true_q" in tr for tr in trials):
+            true_motion = jax.jit(jax.vmap(lambda q: K.centroidal_inertia(truth.skeleton, q)))
+    valid = np.asarray(batch.valid) > 0
+    rows, frames, sets = [], [], []
     for k, tr in enumerate(trials):
-        v = valid[k]
+        idx = np.flatnonzero(valid[k])  # the batch's frames are the trial's, padded at the end
+        d = {key: x[k][idx] for key, x in per.items()}
+        if true_motion is not None:
+            d["ctrue"], d["Itrue"] = (
+                np.asarray(x)[idx] for x in true_motion(jnp.asarray(tr["true_q"]))
+            )
+        sets.append(d)
+        rows.append({"trial": tr["name"], **_whole_body_stats(d)})
         frames.append(
             {
-                "time": np.asarray(tr["time"])[np.flatnonzero(v)],
-                "tables": c_t[k][v],
-                "identified": c_h[k][v],
-                "se": None if se_c is None else se_c[k][v],
-                "true": None,
+                "time": np.asarray(tr["time"])[idx],
+                "tables": d["ct"],
+                "identified": d["ch"],
+                "se": d.get("se"),
+                "true": d.get("ctrue"),
             }
         )
-        row = {
-            "trial": tr["name"],
-            "com_change_mm": mm(c_h[k][v] - c_t[k][v]),
-            "com_prior_sd_mm": [1000 * _rms(sd_c[k][v][:, i]) for i in range(3)],
-            "com_change_prior_z": zscore(c_h[k][v] - c_t[k][v], sd_c[k][v]),
-            "inertia_change_pct": pct(I_h[k][v], I_t[k][v]),
-            "inertia_prior_sd_pct": rel(sd_I[k][v], I_t[k][v]),
-        }
-        pool["sd"].append(sd_c[k][v])
-        pool["sdI"].append(sd_I[k][v])
-        if se_c is not None:
-            s = se_c[k][v]
-            row["com_se_mm"] = [1000 * _rms(s[:, i]) for i in range(3)]
-            row["inertia_se_pct"] = 100 * _rms(
-                np.linalg.norm(se_I[k][v], axis=(-2, -1)) / np.linalg.norm(I_h[k][v], axis=(-2, -1))
-            )
-            pool["se"].append(s)
-            pool["seI"].append(se_I[k][v])
-        pool["ct"].append(c_t[k][v])
-        pool["ch"].append(c_h[k][v])
-        pool["It"].append(I_t[k][v])
-        pool["Ih"].append(I_h[k][v])
-        if ref is not None:
-            cg, Ig = ref[0][k][v], ref[1][k][v]
-            row["com_error_segments_mm"] = {
-                "tables": mm(c_t[k][v] - cg),
-                "identified": mm(c_h[k][v] - cg),
-            }
-            row["inertia_error_segments_pct"] = {
-                "tables": pct(I_t[k][v], Ig),
-                "identified": pct(I_h[k][v], Ig),
-            }
-            if se_c is not None:
-                row["com_within_2se"] = float(np.mean(np.abs(c_h[k][v] - cg) <= 2 * se_c[k][v]))
-            pool["cg"].append(cg)
-            pool["Ig"].append(Ig)
-            if "true_q" in tr:
-                idx = np.flatnonzero(v)  # the batch's frames are the trial's, padded at the end
-                ctrue, Itrue = (np.asarray(x)[idx] for x in true_motion(jnp.asarray(tr["true_q"])))
-                row["com_error_mm"] = {
-                    "tables": mm(c_t[k][v] - ctrue),
-                    "identified": mm(c_h[k][v] - ctrue),
-                    "kinematics": mm(cg - ctrue),
-                }
-                row["inertia_error_pct"] = {
-                    "tables": pct(I_t[k][v], Itrue),
-                    "identified": pct(I_h[k][v], Itrue),
-                }
-                if se_c is not None:
-                    row["com_error_mm"]["within_2se"] = float(
-                        np.mean(np.abs(c_h[k][v] - ctrue) <= 2 * se_c[k][v])
-                    )
-                    row["inertia_error_pct"]["within_2se"] = inside(I_h[k][v] - Itrue, se_I[k][v])
-                pool["ctrue"].append(ctrue)
-                pool["Itrue"].append(Itrue)
-                frames[-1]["true"] = ctrue
-        rows.append(row)
-    cat = {k: np.concatenate(x) for k, x in pool.items() if x}
-    shift = cat["ch"] - cat["ct"]
-    allf = {
-        "com_change_mm": mm(shift),
-        "com_change_mean_mm": (1000 * shift.mean(0)).tolist(),
-        "com_prior_sd_mm": [1000 * _rms(cat["sd"][:, i]) for i in range(3)],
-        "com_change_prior_z": zscore(shift, cat["sd"]),
-        "inertia_change_pct": pct(cat["Ih"], cat["It"]),
-        "inertia_prior_sd_pct": rel(cat["sdI"], cat["It"]),
-    }
-    dI = np.linalg.norm(cat["Ih"] - cat["It"], axis=(-2, -1))
-    allf["inertia_change_prior_z"] = _rms(
-        dI / np.maximum(np.linalg.norm(cat["sdI"], axis=(-2, -1)), 1e-12)
-    )
-    flags = [
-        f"whole-body CoM: the identified model's lies {allf['com_change_mean_mm'][i]:+.0f} mm "
-        f"along {'xyz'[i]} from the tables' on average over the trials' postures, "
-        f"{allf['com_change_prior_z'][i]:.1f} prior SDs (SD {allf['com_prior_sd_mm'][i]:.1f} mm):"
-        " the data ask for a mass distribution that the tables' priors do not allow (check the "
-        "model and the kinematics for an error that the masses absorb)"
-        for i in range(3)
-        if allf["com_change_prior_z"][i] > _PRIOR_LIMIT
-    ]
-    if allf["inertia_change_prior_z"] > _PRIOR_LIMIT:
-        flags.append(
-            f"whole-body inertia about the CoM: the identified model's differs from the tables' "
-            f"by {allf['inertia_change_pct']:.0f} % over the trials' postures, "
-            f"{allf['inertia_change_prior_z']:.1f} prior SDs (SD {allf['inertia_prior_sd_pct']:.1f}"
-            " %): more than the tables' priors allow (check the model and the kinematics)"
-        )
-    if "se" in cat:
-        allf["com_se_mm"] = [1000 * _rms(cat["se"][:, i]) for i in range(3)]
-    if "cg" in cat:
-        allf["com_error_segments_mm"] = {
-            "tables": mm(cat["ct"] - cat["cg"]),
-            "identified": mm(cat["ch"] - cat["cg"]),
-            "identified_per_axis": [1000 * _rms((cat["ch"] - cat["cg"])[:, i]) for i in range(3)],
-        }
-        allf["inertia_error_segments_pct"] = {
-            "tables": pct(cat["It"], cat["Ig"]),
-            "identified": pct(cat["Ih"], cat["Ig"]),
-        }
-        if "se" in cat:
-            allf["com_within_2se"] = float(np.mean(np.abs(cat["ch"] - cat["cg"]) <= 2 * cat["se"]))
-    if "ctrue" in cat and len(pool["ctrue"]) == len(rows):
-        err = cat["ch"] - cat["ctrue"]
-        allf["com_error_mm"] = {
-            "tables": mm(cat["ct"] - cat["ctrue"]),
-            "identified": mm(cat["ch"] - cat["ctrue"]),
-            "identified_per_axis": [1000 * _rms(err[:, i]) for i in range(3)],
-            "identified_max": 1000 * float(np.max(np.linalg.norm(err, axis=-1))),
-            "kinematics": mm(cat["cg"] - cat["ctrue"]),
-        }
-        if "se" in cat:
-            allf["com_error_mm"]["within_2se"] = float(
-                np.mean(np.abs(cat["ch"] - cat["ctrue"]) <= 2 * cat["se"])
-            )
-        allf["inertia_error_pct"] = {
-            "tables": pct(cat["It"], cat["Itrue"]),
-            "identified": pct(cat["Ih"], cat["Itrue"]),
-        }
-        if "seI" in cat:
-            allf["inertia_error_pct"]["within_2se"] = inside(cat["Ih"] - cat["Itrue"], cat["seI"])
-    return {"trials": rows, "all": allf, "flags": flags}, frames
+    allf = _whole_body_stats({key: np.concatenate([d[key] for d in sets]) for key in sets[0]})
+    return {"trials": rows, "all": allf, "flags": _whole_body_flags(allf)}, frames
 
 
 def whole_body_csv(frames, names) -> str:

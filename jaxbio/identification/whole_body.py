@@ -12,11 +12,11 @@ masses are not identifiable.
 :func:`whole_body` gives both for a skeleton over a batch's recorded postures,
 :func:`whole_body_se` their standard errors from the identified parameters' covariance (the
 delta method through :meth:`ParamMap.to_skeleton`), :func:`whole_body_prior_sd` how far the
-tables' priors alone let them move.
+tables' priors alone let them move. Both come from one :func:`whole_body_jacobian` and
+:func:`propagate_sd`, which a caller that wants both uses directly.
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float
@@ -38,38 +38,65 @@ def whole_body(
     return centroidal_inertia_from_poses(motion.R, motion.p, skel.mass, skel.com, skel.inertia)
 
 
-def _propagate(param_map, base_skel, theta, cov, motion, who):
-    """``sqrt(diag(G cov G^T))``, ``G`` the derivative of :func:`whole_body` in ``theta``.
+def whole_body_jacobian(
+    param_map: ParamMap, base_skel: Skeleton, theta: dict, motion: BodyMotion
+) -> tuple[np.ndarray, np.ndarray]:
+    """Derivatives of :func:`whole_body` in the flattened ``theta["body"]``.
 
-    ``cov`` is a matrix over the flattened ``theta["body"]`` or a function of (its flat
-    values, the unravel function) that returns one.
+    Args:
+        param_map: the map the parameters were identified with; it must not free joint
+            centres or axes (the poses of ``motion`` are then those of every candidate model).
+        base_skel: the skeleton given to the map.
+        theta: the parameters at which to differentiate.
+        motion: the poses, leading axes as in :func:`whole_body`.
+
+    Returns:
+        (d CoM (..., 3, n_g), d inertia (..., 3, 3, n_g)).
     """
     if param_map.changes_kinematics:
         raise ValueError(
-            f"{who}: `param_map` frees joint centres or axes, so the poses of `motion` depend "
-            "on the parameters; expected a map of inertial parameters only"
+            "whole_body: `param_map` frees joint centres or axes, so the poses of `motion` "
+            "depend on the parameters; expected a map of inertial parameters only"
         )
     g0, unravel = ravel_pytree(theta["body"])
-    cov = np.asarray(cov(g0, unravel) if callable(cov) else cov, float)
-    if cov.shape != (g0.size, g0.size):
-        raise ValueError(
-            f"{who}: `global_cov` must be ({g0.size}, {g0.size}) for these parameters, "
-            f"got {cov.shape}"
-        )
 
     def f(g):
         skel = param_map.to_skeleton({"body": unravel(g), "trial": theta["trial"]}, base_skel)
         return whole_body(skel, motion)
 
     Jc, JI = jax.jit(jax.jacfwd(f))(g0)
+    return np.asarray(Jc), np.asarray(JI)
+
+
+def propagate_sd(J, cov, *, name: str = "cov") -> np.ndarray:
+    """``sqrt(diag(J cov J^T))`` over the last axis of ``J`` (..., n).
+
+    NaN for a covariance that is not finite.
+    """
+    J = np.asarray(J)
+    cov = np.asarray(cov, float)
+    n = J.shape[-1]
+    if cov.shape != (n, n):
+        raise ValueError(f"`{name}` must be ({n}, {n}) for these parameters, got {cov.shape}")
     if not np.all(np.isfinite(cov)):
-        return np.full(np.shape(Jc)[:-1], np.nan), np.full(np.shape(JI)[:-1], np.nan)
-    C = jnp.asarray(cov, g0.dtype)
-    var = lambda J: jnp.einsum("...i,ij,...j->...", J, C, J)  # noqa: E731
-    return (
-        np.sqrt(np.maximum(np.asarray(var(Jc)), 0.0)),
-        np.sqrt(np.maximum(np.asarray(var(JI)), 0.0)),
-    )
+        return np.full(J.shape[:-1], np.nan)
+    var = np.einsum("...i,ij,...j->...", J, cov, J)
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def prior_cov(param_map: ParamMap, base_skel: Skeleton, theta: dict) -> np.ndarray:
+    """Prior covariance of the flattened ``theta["body"]``.
+
+    The pseudo-inverse of the Gauss-Newton matrix of the standardised
+    :meth:`ParamMap.prior_residuals`, at ``theta``.
+    """
+    g0, unravel = ravel_pytree(theta["body"])
+
+    def r(g):
+        return param_map.prior_residuals({"body": unravel(g), "trial": theta["trial"]}, base_skel)
+
+    Jp = np.asarray(jax.jit(jax.jacfwd(r))(g0), float)
+    return np.linalg.pinv(Jp.T @ Jp, hermitian=True)
 
 
 def whole_body_se(
@@ -82,8 +109,8 @@ def whole_body_se(
     """Standard errors of :func:`whole_body` for the identified parameters ``theta``.
 
     Args:
-        param_map: the map the parameters were identified with; it must not free joint
-            centres or axes (the poses of ``motion`` are then those of every candidate model).
+        param_map: the map the parameters were identified with (no free joint centres or
+            axes, see :func:`whole_body_jacobian`).
         base_skel: the skeleton given to the map.
         theta: the identified parameters.
         global_cov: covariance of the flattened ``theta["body"]``
@@ -94,7 +121,11 @@ def whole_body_se(
         (SE of the CoM (..., 3) [m], SE of each inertia entry (..., 3, 3) [kg m^2]); NaN where
         the covariance is not finite.
     """
-    return _propagate(param_map, base_skel, theta, global_cov, motion, "whole_body_se")
+    Jc, JI = whole_body_jacobian(param_map, base_skel, theta, motion)
+    return (
+        propagate_sd(Jc, global_cov, name="global_cov"),
+        propagate_sd(JI, global_cov, name="global_cov"),
+    )
 
 
 def whole_body_prior_sd(
@@ -102,23 +133,14 @@ def whole_body_prior_sd(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Prior SDs of :func:`whole_body`: how far the tables' priors let the whole body move.
 
-    The prior covariance of the flattened ``theta["body"]`` is the pseudo-inverse of the
-    prior residuals' Gauss-Newton matrix (:meth:`ParamMap.prior_residuals` are standardised),
-    linearised at ``theta``, and it is propagated like :func:`whole_body_se`. An identified
-    whole-body CoM many prior SDs from the tables' means the data ask for a mass distribution
-    that subjects do not have: a model or kinematic error the masses absorb.
+    The prior covariance (:func:`prior_cov`, linearised at ``theta``) is propagated like
+    :func:`whole_body_se`. An identified whole-body CoM many prior SDs from the tables' means
+    the data ask for a mass distribution that subjects do not have: a model or kinematic
+    error the masses absorb.
 
     Returns:
         (prior SD of the CoM (..., 3) [m], of each inertia entry (..., 3, 3) [kg m^2]).
     """
-
-    def prior_cov(g0, unravel):
-        def r(g):
-            return param_map.prior_residuals(
-                {"body": unravel(g), "trial": theta["trial"]}, base_skel
-            )
-
-        Jp = np.asarray(jax.jit(jax.jacfwd(r))(g0), float)
-        return np.linalg.pinv(Jp.T @ Jp, hermitian=True)
-
-    return _propagate(param_map, base_skel, theta, prior_cov, motion, "whole_body_prior_sd")
+    Jc, JI = whole_body_jacobian(param_map, base_skel, theta, motion)
+    C = prior_cov(param_map, base_skel, theta)
+    return propagate_sd(Jc, C), propagate_sd(JI, C)
