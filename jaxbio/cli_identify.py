@@ -333,6 +333,22 @@ SCHEMA = Table(
                 "reweight": _opt(
                     bool, True, "refit with SDs from the residuals and their correlation time"
                 ),
+                "angmom_phases": _opt(
+                    str,
+                    "flight",
+                    "where the angular-momentum term (weights.angmom) applies: 'flight' "
+                    "(conservation in each flight phase: no loads, no force noise) or 'all' "
+                    "(against the integrated moments of the loads)",
+                    choices=("flight", "all"),
+                ),
+                "angmom_margin": _opt(
+                    float,
+                    1.5,
+                    "flight frames closer than this many cutoff periods "
+                    "(1 / preprocess.cutoff) to a frame in contact are left out of the "
+                    "angular-momentum term (the low-pass spreads take-off and landing)",
+                    minimum=0.0,
+                ),
             },
             doc="stage 3: segment parameters",
         ),
@@ -348,12 +364,22 @@ SCHEMA = Table(
             {
                 "com": _opt(float, 1.0, "CoM-trajectory term", minimum=0.0),
                 "root": _opt(float, 1.0, "root-residual term", minimum=0.0),
+                "angmom": _opt(
+                    float,
+                    0.0,
+                    "angular-momentum term: the whole-body angular momentum about the CoM "
+                    "against the integral of the loads' moments (velocities only)",
+                    minimum=0.0,
+                ),
                 "prior": _opt(float, 1.0, "prior term", minimum=0.0),
                 "smooth": _opt(float, 1.0, "ML-force smoothness term", minimum=0.0),
                 "sigma_com": _opt(float, 2e-3, "nominal CoM-trajectory error [m]", positive=True),
                 "sigma_force": _opt(float, 20.0, "nominal root force residual [N]", positive=True),
                 "sigma_moment": _opt(
                     float, 5.0, "nominal root moment residual [N m]", positive=True
+                ),
+                "sigma_angmom": _opt(
+                    float, 0.5, "nominal angular-momentum error [N m s]", positive=True
                 ),
                 "root_components": _opt(
                     list,
@@ -865,6 +891,15 @@ def identify_segments(cfg, skel, trials, say, progress=True):
         terms.append(
             L.RootResidual(w["root"], w["sigma_force"], w["sigma_moment"], components=comps)
         )
+    if w["angmom"] > 0:
+        terms.append(
+            L.AngularMomentum(
+                w["angmom"],
+                w["sigma_angmom"],
+                flight_only=ic["angmom_phases"] == "flight",
+                margin=_angmom_margin(cfg),
+            )
+        )
     if ic["estimate_ml"] and w["smooth"] > 0:
         terms.append(L.Smoothness(w["smooth"], w["sigma_smooth"]))
     if w["prior"] > 0:
@@ -907,6 +942,12 @@ def identify_segments(cfg, skel, trials, say, progress=True):
             f = math.sqrt(max(c["variance"] * c["tau"], 1e-12))
             if isinstance(t, L.CoMTrajectory):
                 new.append(L.CoMTrajectory(t.weight, t.sigma * f, t.axes, t.integrator))
+            elif isinstance(t, L.AngularMomentum):
+                new.append(
+                    L.AngularMomentum(
+                        t.weight, t.sigma * f, flight_only=t.flight_only, margin=t.margin
+                    )
+                )
             else:
                 new.append(
                     L.RootResidual(
@@ -943,6 +984,12 @@ def identify_segments(cfg, skel, trials, say, progress=True):
         if ic["ml_se_check"] != "none" and sol.uncertainty.ml_total_se is not None:
             sol = _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, skel)
     return sol, pm, loss, batch, theta0
+
+
+def _angmom_margin(cfg) -> float:
+    """The angular-momentum term's margin around contact [s]: cutoff periods x 1 / cutoff."""
+    fc = cfg["preprocess"]["cutoff"]
+    return cfg["identify"]["angmom_margin"] / fc if fc > 0 else 0.0
 
 
 _CHECK_MIN_FRAMES = 20  # frames in contact that a zone of the SE check needs for a ratio
@@ -1101,6 +1148,9 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel)
                     components=t.components,
                 )
             )
+        elif isinstance(t, L.AngularMomentum) and c and not t.flight_only:
+            f = math.sqrt(max(c["variance"], 1e-12))
+            terms.append(L.AngularMomentum(t.weight, t.sigma * f, whitening(c)))
         elif isinstance(t, L.Smoothness):
             terms.append(t)
     loss_b = L.Loss(tuple(terms))

@@ -192,6 +192,77 @@ def test_numerov_fourth_order():
     assert errs[0] / errs[1] > 12  # ~16 for fourth order
 
 
+@pytest.mark.parametrize("T", [50, 4])
+def test_cumulative_integral_exact_for_cubics(T):
+    # fourth order inside, the quadratic rule at the ends: exact for cubics throughout, also
+    # when the valid frames end before the padding
+    h = 0.02
+    t = np.arange(T) * h
+    y = np.stack([2.0 - t + 3 * t**2, t**3 - 0.5 * t**2], 1)
+    ex = np.stack([2 * t - t**2 / 2 + t**3, t**4 / 4 - t**3 / 6], 1)
+    np.testing.assert_allclose(L.cumulative_integral(jnp.asarray(y), h), ex, atol=1e-13)
+    if T > 10:
+        v = (np.arange(T) < T - 7).astype(float)
+        pad = y.copy()
+        pad[T - 7 :] = 1e3  # garbage in the padded frames
+        out = L.cumulative_integral(jnp.asarray(pad), h, jnp.asarray(v))
+        np.testing.assert_allclose(np.asarray(out)[: T - 7], ex[: T - 7], atol=1e-13)
+
+
+def test_angular_momentum_is_the_integral_of_the_loads_moments(mini):
+    # consistent loads: L about the CoM from the velocities equals L(0) plus the integrated
+    # moments of the loads about the moving CoM (up to the rule's h^4 error)
+    rng = np.random.default_rng(12)
+    tr = _consistent_trial(mini, rng, T=120)
+    batch = L.make_batch([tr], mini, contact_bodies=("r_foot", "l_foot"))
+    bk = jax.tree_util.tree_map(lambda x: x[0], batch)
+    tp = PM.param_map(mini, ntrial=1).trial_params(
+        PM.param_map(mini, ntrial=1).init(mini, jnp.zeros((1, 3)), jnp.zeros((1, 3)))
+    )
+    tp = jax.tree_util.tree_map(lambda x: x[0], tp)
+    ctx = L.TrialContext(mini, tp, bk, bk.motion, {})
+    term = L.AngularMomentum(1.0, 1.0)
+    r = np.asarray(term.residuals(ctx))
+    _, Lk = jax.vmap(lambda mo: L.centroidal_momentum(mini, mo))(bk.motion)
+    scale = np.abs(np.asarray(Lk)).max()
+    assert scale > 1.0  # the motion has angular momentum
+    assert np.abs(r).max() < 1e-5 * scale
+    # and the momentum is I_c w for a rigid rotation: the centroidal inertia at the pose
+    q = jnp.asarray(tr["q"][10])
+    qd = np.zeros(mini.nv)
+    qd[3:6] = [0.4, -1.1, 0.7]
+    mo = L.body_motion(mini, q, jnp.asarray(qd), jnp.zeros(mini.nv))
+    _, Lr = L.centroidal_momentum(mini, mo)
+    _, Ic = jaxbio.centroidal_inertia(mini, q)
+    R0 = np.asarray(mo.R[0])
+    np.testing.assert_allclose(Lr, np.asarray(Ic) @ (R0 @ qd[3:6]), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.035])
+def test_angular_momentum_in_flight_is_its_deviation_from_each_phase_mean(mini, margin):
+    # flight-only reading: every flight phase conserves L, so each of its frames gives L less
+    # the phase's mean; frames in contact, or within `margin` of one, give nothing
+    rng = np.random.default_rng(13)
+    tr = _consistent_trial(mini, rng, T=70)
+    c = np.ones((70, 2))
+    c[10:25] = 0.0  # a flight phase
+    c[40:60] = 0.0  # and another one
+    c[48, 0] = 1.0  # one foot touches briefly: two phases of the second
+    tr["contact"] = c
+    batch = L.make_batch([tr], mini, contact_bodies=("r_foot", "l_foot"))
+    bk = jax.tree_util.tree_map(lambda x: x[0], batch)
+    ctx = L.TrialContext(mini, None, bk, bk.motion, {})
+    r = np.asarray(L.AngularMomentum(1.0, 0.5, flight_only=True, margin=margin).residuals(ctx))
+    Lk = np.asarray(jax.vmap(lambda mo: L.centroidal_momentum(mini, mo)[1])(bk.motion))
+    k = 0 if margin == 0 else 3  # 100 Hz frames: 4 or more from contact remain
+    want = np.zeros_like(Lk)
+    for a, b in ((10, 25), (40, 48), (49, 60)):
+        a, b = a + k, b - k
+        want[a:b] = (Lk[a:b] - Lk[a:b].mean(0)) / 0.5
+    np.testing.assert_allclose(r, want, atol=1e-12)
+    assert np.abs(want).max() > 0.1
+
+
 def _ar2_acf(a1, a2, n):
     acf = [1.0, a1 / (1 - a2)]
     while len(acf) < n:
@@ -372,6 +443,8 @@ def grad_problem(mini):
         L.CoMTrajectory(1.0, 1e-2, rho=L.ar_whitening(np.tile(_ar2_acf(1.2, -0.5, 4), (3, 1)), 3)),
         L.RootResidual(1.0, 10.0, 2.0),
         L.RootResidual(1.0, 10.0, 2.0, rho=L.ar_whitening(np.tile([1.0, 0.6, 0.3], (6, 1)), 2)),
+        L.AngularMomentum(1.0, 0.2),
+        L.AngularMomentum(1.0, 0.2, rho=L.ar_whitening(np.tile([1.0, 0.6, 0.3], (3, 1)), 2)),
         L.MarkerError(1.0, 1e-3, iterations=6),
         L.Smoothness(1.0, 5.0),
         L.Prior(1.0),

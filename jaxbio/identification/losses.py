@@ -55,6 +55,7 @@ class BodyMotion(eqx.Module):
         w: angular velocity [rad/s], (..., nbody, 3).
         alpha: angular acceleration [rad/s^2], (..., nbody, 3).
         a: classical linear acceleration of the body origin [m/s^2], (..., nbody, 3).
+        v: velocity of the body origin [m/s], (..., nbody, 3), or None.
     """
 
     R: Array
@@ -62,13 +63,19 @@ class BodyMotion(eqx.Module):
     w: Array
     alpha: Array
     a: Array
+    v: Array | None = None
 
 
 def body_motion(skel: Skeleton, q, qd, qdd) -> BodyMotion:
     """:class:`BodyMotion` of one frame from :func:`jaxbio.forward_kinematics`."""
     k = forward_kinematics(skel, q, qd, qdd)
     return BodyMotion(
-        k.rotation, k.position, k.angular_velocity, k.angular_acceleration, k.linear_acceleration
+        k.rotation,
+        k.position,
+        k.angular_velocity,
+        k.angular_acceleration,
+        k.linear_acceleration,
+        k.linear_velocity,
     )
 
 
@@ -490,6 +497,55 @@ def momentum_residual(skel: Skeleton, motion: BodyMotion, force, cop, moment, re
     return jnp.concatenate([F, N])
 
 
+def centroidal_momentum(skel: Skeleton, motion: BodyMotion):
+    """Whole-body CoM [m] and angular momentum about it [N m s], world frame, one frame.
+
+    ``L = sum_i R_i J_i R_i^T w_i + m_i (c_i - c) x (v_i - v_c)``: first derivatives of the
+    kinematics only (``motion.v`` is needed).
+    """
+    if motion.v is None:
+        raise ValueError("centroidal_momentum needs `motion.v` (body_motion computes it)")
+    R, w = motion.R, motion.w
+    r = jnp.einsum("bij,bj->bi", R, skel.com)
+    c_b = motion.p + r
+    v_b = motion.v + jnp.cross(w, r)
+    m = skel.mass
+    M = m.sum()
+    c = (m[:, None] * c_b).sum(0) / M
+    vc = (m[:, None] * v_b).sum(0) / M
+    w_b = jnp.einsum("bji,bj->bi", R, w)
+    spin = jnp.einsum("bij,bjk,bk->bi", R, skel.inertia, w_b)
+    orbit = m[:, None] * jnp.cross(c_b - c, v_b - vc)
+    return c, (spin + orbit).sum(0)
+
+
+def cumulative_integral(y, h, valid=None):
+    """Running integral of samples y (T, k) at step ``h`` from the first sample, (T, k).
+
+    Each interval integrates the cubic through four neighbouring samples (exact for cubics,
+    fourth order): ``h/24 (-y[k-1] + 13 y[k] + 13 y[k+1] - y[k+2])`` inside, one-sided
+    ``h/24 (9 y[k] + 19 y[k+1] - 5 y[k+2] + y[k+3])`` for the first interval and its mirror
+    image for the last one, before the end or before the first frame that ``valid`` (T,)
+    marks 0. Needs T >= 4.
+    """
+    T = y.shape[0]
+    if T < 4:
+        raise ValueError(f"cumulative_integral needs at least 4 samples, got {T}")
+    z = jnp.zeros_like(y[:2])
+    ext = jnp.concatenate([z, y, z])  # ext[k + 2] = y[k]
+    n = T - 1
+    ym2, ym, y0, y1, y2, y3 = (ext[j : j + n] for j in range(6))  # y[k-2] ... y[k+3]
+    fwd = h * (9 * y0 + 19 * y1 - 5 * y2 + y3) / 24
+    bwd = h * (9 * y1 + 19 * y0 - 5 * ym + ym2) / 24
+    cub = h * (-ym + 13 * y0 + 13 * y1 - y2) / 24
+    k = jnp.arange(n)
+    ok2 = k + 2 < T
+    if valid is not None:
+        ok2 = ok2 & (jnp.concatenate([valid[2:], jnp.zeros(1, valid.dtype)]) > 0)
+    seg = jnp.where((k == 0)[:, None], fwd, jnp.where(ok2[:, None], cub, bwd))
+    return jnp.concatenate([jnp.zeros_like(y[:1]), jnp.cumsum(seg, 0)])
+
+
 def integrate_com(acc, com0, vcom0, h, integrator: str = "numerov"):
     """Positions from accelerations (T, 3), initial position/velocity and step ``h``.
 
@@ -692,6 +748,78 @@ class RootResidual(AbstractTerm):
         return jnp.sqrt(self.weight) * prewhiten(r, self.rho, w)
 
 
+class AngularMomentum(AbstractTerm):
+    """Whole-body angular momentum about the CoM against the integral of the external moments.
+
+    The rotational counterpart of :class:`CoMTrajectory`: ``L(t)`` from the kinematics and
+    the segment parameters (velocities only, no accelerations) minus ``L(0) + int_0^t sum_i
+    (p_i - c) x F_i + M_i dt`` (the loads' moments about the moving whole-body CoM; gravity
+    has none). Second derivatives of noisy kinematics are what limit the root moment
+    residual; here the kinematic noise enters once differentiated. The trial's initial
+    momentum ``L(0)`` is eliminated by projection (the mean difference over the valid frames
+    is removed, the least-squares ``L(0)``).
+
+    Attributes:
+        weight: term weight.
+        sigma: nominal SD [N m s], scalar or (3,).
+        rho: AR(1) coefficient or AR(p) whitening rows (one set per axis), see
+            :func:`prewhiten`.
+        flight_only: use only the flight phases (no contact loaded): there ``L`` is
+            conserved, ``L(t)`` minus the phase's mean is the residual, and no force noise
+            enters.
+        margin: with ``flight_only``, frames closer than this to a frame in contact are left
+            out [s] (the low-pass of the kinematics spreads take-off and landing into the
+            flight by about one cutoff period).
+    """
+
+    weight: float = 1.0
+    sigma: float | tuple = 0.5
+    rho: float | np.ndarray = 0.0
+    flight_only: bool = eqx.field(static=True, default=False)
+    margin: float = 0.0
+    name: ClassVar[str] = "angular_momentum"
+
+    def residuals(self, ctx: TrialContext):
+        """(T, 3) standardised angular momentum differences of one trial."""
+        c, Lk = jax.vmap(lambda mo: centroidal_momentum(ctx.skel, mo))(ctx.motion)
+        w = ctx.batch.valid
+        if self.flight_only:
+            return self._flight(Lk, w, ctx.batch.contact, ctx.batch.dt)
+        f = total_forces(ctx.batch, ctx.tp)
+        mom = (jnp.cross(ctx.batch.cop - c[:, None], f) + ctx.batch.moment).sum(1)
+        d = Lk - cumulative_integral(mom, ctx.batch.dt, w)
+        d = d - (d * w[:, None]).sum(0) / jnp.maximum(w.sum(), 1.0)
+        return self._standardise(d, w)
+
+    def _flight(self, Lk, valid, contact, dt):
+        # each flight phase conserves L: its frames' deviation from the phase mean, leaving
+        # out the frames within `margin` of a frame in contact (where the low-pass of the
+        # kinematics spreads the take-off and landing into the flight)
+        T = Lk.shape[0]
+        if contact.shape[-1] == 0:
+            fl = valid > 0
+        else:
+            on = contact.sum(-1) > 0
+            i = jnp.arange(T)
+            last = jax.lax.cummax(jnp.where(on, i, -(10**9)))
+            nxt = jax.lax.cummin(jnp.where(on, i, 10**9), reverse=True)
+            gap = jnp.minimum(i - last, nxt - i).astype(Lk.dtype) * dt
+            fl = (valid > 0) & ~on & (gap > self.margin)
+        start = fl & ~jnp.concatenate([jnp.zeros(1, bool), fl[:-1]])
+        pid = jnp.where(fl, jnp.cumsum(start), 0)
+        n = Lk.shape[0] + 1
+        w = fl.astype(Lk.dtype)
+        tot = jax.ops.segment_sum(Lk * w[:, None], pid, num_segments=n)
+        cnt = jax.ops.segment_sum(w, pid, num_segments=n)
+        mean = tot / jnp.maximum(cnt, 1.0)[:, None]
+        return self._standardise((Lk - mean[pid]) * w[:, None], w)
+
+    def _standardise(self, d, w):
+        s = jnp.broadcast_to(jnp.asarray(self.sigma, d.dtype), (3,))
+        r = d / s * w[:, None]
+        return jnp.sqrt(self.weight) * prewhiten(r, self.rho, w)
+
+
 class MarkerError(AbstractTerm):
     """Model minus measured markers at the least-squares pose (variable projection), / sigma.
 
@@ -797,7 +925,9 @@ class Loss(eqx.Module):
         """Residuals of one trial (no leading trial axis), by term name, each (T or n, k)."""
         skel = param_map.to_skeleton({"body": theta_body, "trial": {}}, base_skel)
         tp = param_map.trial_params({"body": theta_body, "trial": theta_trial_k})
-        needs_motion = any(t.name in ("com_trajectory", "root_residual") for t in self.terms)
+        needs_motion = any(
+            t.name in ("com_trajectory", "root_residual", "angular_momentum") for t in self.terms
+        )
         motion = batch_k.motion
         if needs_motion and (motion is None or param_map.changes_kinematics):
             motion = jax.vmap(lambda a, b, c: body_motion(skel, a, b, c))(

@@ -31,7 +31,8 @@ import numpy as np
 from .losses import Loss, TrialBatch
 from .params import ParamMap
 
-_TIME_TERMS = ("com_trajectory", "root_residual", "marker_error")
+_TIME_TERMS = ("com_trajectory", "root_residual", "angular_momentum", "marker_error")
+_PHASE_TERMS = ("angular_momentum",)
 
 
 @dataclass
@@ -184,7 +185,10 @@ def gauss_newton(
         if n and name in _TIME_TERMS:
             T, k = shape
             rb = blk.reshape(B, T, k)
-            nrow = float(valid.sum() * k)
+            if name in _PHASE_TERMS:  # residuals in some phases only: their frames count
+                nrow = float(np.sum((np.abs(rb) > 0).any(-1) & (valid > 0)) * k)
+            else:
+                nrow = float(valid.sum() * k)
             var = float(np.sum(rb * rb) / max(nrow, 1.0))
             tau, rho = _ar1_tau(rb, valid)
             c = var * tau if scale else 1.0
