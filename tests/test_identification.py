@@ -472,6 +472,21 @@ def test_loss_term_gradients(mini, grad_problem, term):
         np.testing.assert_allclose(jvp(vec, d), fd, rtol=2e-6, atol=1e-8)
 
 
+def test_row_layout_is_the_stacking_order_of_the_terms(mini, grad_problem):
+    # the terms' rows lie in the order of the loss's terms (not the sorted names)
+    pm, batch, vec, unravel = grad_problem
+    terms = (L.RootResidual(1.0, 10.0, 2.0), L.AngularMomentum(1.0, 0.2), L.CoMTrajectory())
+    loss = L.Loss(terms)
+    th = unravel(vec)
+    lay = loss.trial_row_layout(pm, mini, th, batch)
+    assert list(lay) == [t.name for t in terms]
+    rt, _ = loss.residual_blocks(pm, mini, th, batch)
+    for t in terms:
+        a, shape = lay[t.name]
+        alone = L.Loss((t,)).residual_blocks(pm, mini, th, batch)[0]
+        np.testing.assert_array_equal(np.asarray(rt)[:, a : a + int(np.prod(shape))], alone)
+
+
 @pytest.mark.parametrize("locked", [(), (8, 11)], ids=["free", "locked"])
 def test_ik_refine_projected_jacobian(mini, locked):
     # at a zero-residual optimum, the implicit derivative of the refined pose is exact; locked

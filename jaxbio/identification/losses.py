@@ -948,7 +948,8 @@ class Loss(eqx.Module):
             jax.tree_util.tree_map(lambda x: x[0], batch),
         )
         out, a = {}, 0
-        for name, sd in shapes.items():
+        for name in (t.name for t in self.trial_terms):  # the stacking order, not the sorted
+            sd = shapes[name]  # keys of the shapes' pytree
             out[name] = (a, tuple(sd.shape))
             a += int(np.prod(sd.shape))
         return out
