@@ -335,7 +335,7 @@ SCHEMA = Table(
                 ),
                 "angmom_phases": _opt(
                     str,
-                    "flight",
+                    "all",
                     "where the angular-momentum term (weights.angmom) applies: 'flight' "
                     "(conservation in each flight phase: no loads, no force noise) or 'all' "
                     "(against the integrated moments of the loads)",
@@ -366,7 +366,7 @@ SCHEMA = Table(
                 "root": _opt(float, 1.0, "root-residual term", minimum=0.0),
                 "angmom": _opt(
                     float,
-                    0.0,
+                    1.0,
                     "angular-momentum term: the whole-body angular momentum about the CoM "
                     "against the integral of the loads' moments (velocities only)",
                     minimum=0.0,
