@@ -366,7 +366,7 @@ SCHEMA = Table(
                 "root": _opt(float, 1.0, "root-residual term", minimum=0.0),
                 "angmom": _opt(
                     float,
-                    1.0,
+                    0.0,
                     "angular-momentum term: the whole-body angular momentum about the CoM "
                     "against the integral of the loads' moments (velocities only)",
                     minimum=0.0,
