@@ -341,6 +341,13 @@ SCHEMA = Table(
                     "(against the integrated moments of the loads)",
                     choices=("flight", "all"),
                 ),
+                "angmom_window": _opt(
+                    float,
+                    0.0,
+                    "with angmom_phases = 'all': windows of this length [s], each with its own "
+                    "initial angular momentum (0: one per trial)",
+                    minimum=0.0,
+                ),
                 "angmom_margin": _opt(
                     float,
                     1.5,
@@ -898,6 +905,7 @@ def identify_segments(cfg, skel, trials, say, progress=True):
                 w["sigma_angmom"],
                 flight_only=ic["angmom_phases"] == "flight",
                 margin=_angmom_margin(cfg),
+                window=ic["angmom_window"],
             )
         )
     if ic["estimate_ml"] and w["smooth"] > 0:
@@ -945,7 +953,11 @@ def identify_segments(cfg, skel, trials, say, progress=True):
             elif isinstance(t, L.AngularMomentum):
                 new.append(
                     L.AngularMomentum(
-                        t.weight, t.sigma * f, flight_only=t.flight_only, margin=t.margin
+                        t.weight,
+                        t.sigma * f,
+                        flight_only=t.flight_only,
+                        margin=t.margin,
+                        window=t.window,
                     )
                 )
             else:
@@ -1150,7 +1162,7 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel)
             )
         elif isinstance(t, L.AngularMomentum) and c and not t.flight_only:
             f = math.sqrt(max(c["variance"], 1e-12))
-            terms.append(L.AngularMomentum(t.weight, t.sigma * f, whitening(c)))
+            terms.append(L.AngularMomentum(t.weight, t.sigma * f, whitening(c), window=t.window))
         elif isinstance(t, L.Smoothness):
             terms.append(t)
     loss_b = L.Loss(tuple(terms))

@@ -227,6 +227,19 @@ def test_angular_momentum_is_the_integral_of_the_loads_moments(mini):
     scale = np.abs(np.asarray(Lk)).max()
     assert scale > 1.0  # the motion has angular momentum
     assert np.abs(r).max() < 1e-5 * scale
+    # cut into windows, each with its own initial momentum: still consistent, and with loads
+    # that are not, each window's residuals have zero mean (its own least-squares L(0))
+    r_w = np.asarray(L.AngularMomentum(1.0, 1.0, window=0.3).residuals(ctx))
+    assert np.abs(r_w).max() < 1e-5 * scale
+    bad = eqx.tree_at(lambda b: b.moment, bk, bk.moment + 5.0)
+    ctx_b = L.TrialContext(mini, tp, bad, bk.motion, {})
+    r_b = np.asarray(L.AngularMomentum(1.0, 1.0, window=0.3).residuals(ctx_b))
+    for a in range(0, 120, 30):  # 0.3 s windows of 100 Hz frames
+        np.testing.assert_allclose(r_b[a : a + 30].mean(0), 0.0, atol=1e-9)
+        assert np.abs(r_b[a : a + 30]).max() > 0.5
+    whole = np.asarray(L.AngularMomentum(1.0, 1.0).residuals(ctx_b))
+    np.testing.assert_allclose(whole.mean(0), 0.0, atol=1e-9)
+    assert np.abs(whole - r_b).max() > 0.5  # the windows' own L(0) differ from one L(0)
     # and the momentum is I_c w for a rigid rotation: the centroidal inertia at the pose
     q = jnp.asarray(tr["q"][10])
     qd = np.zeros(mini.nv)
@@ -445,6 +458,7 @@ def grad_problem(mini):
         L.RootResidual(1.0, 10.0, 2.0, rho=L.ar_whitening(np.tile([1.0, 0.6, 0.3], (6, 1)), 2)),
         L.AngularMomentum(1.0, 0.2),
         L.AngularMomentum(1.0, 0.2, rho=L.ar_whitening(np.tile([1.0, 0.6, 0.3], (3, 1)), 2)),
+        L.AngularMomentum(1.0, 0.2, window=0.05),
         L.MarkerError(1.0, 1e-3, iterations=6),
         L.Smoothness(1.0, 5.0),
         L.Prior(1.0),

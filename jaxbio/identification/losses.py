@@ -770,6 +770,9 @@ class AngularMomentum(AbstractTerm):
         margin: with ``flight_only``, frames closer than this to a frame in contact are left
             out [s] (the low-pass of the kinematics spreads take-off and landing into the
             flight by about one cutoff period).
+        window: without ``flight_only``, the trial is cut into windows of this length [s],
+            each with its own initial momentum (0: one for the whole trial), so that slow
+            systematic errors of the integrated moments do not accumulate over the trial.
     """
 
     weight: float = 1.0
@@ -777,6 +780,7 @@ class AngularMomentum(AbstractTerm):
     rho: float | np.ndarray = 0.0
     flight_only: bool = eqx.field(static=True, default=False)
     margin: float = 0.0
+    window: float = eqx.field(static=True, default=0.0)
     name: ClassVar[str] = "angular_momentum"
 
     def residuals(self, ctx: TrialContext):
@@ -788,8 +792,13 @@ class AngularMomentum(AbstractTerm):
         f = total_forces(ctx.batch, ctx.tp)
         mom = (jnp.cross(ctx.batch.cop - c[:, None], f) + ctx.batch.moment).sum(1)
         d = Lk - cumulative_integral(mom, ctx.batch.dt, w)
-        d = d - (d * w[:, None]).sum(0) / jnp.maximum(w.sum(), 1.0)
-        return self._standardise(d, w)
+        T = d.shape[0]
+        if self.window > 0:
+            t = jnp.arange(T).astype(d.dtype) * ctx.batch.dt
+            pid = jnp.floor(t / self.window).astype(jnp.int32)
+        else:
+            pid = jnp.zeros(T, jnp.int32)
+        return self._standardise(_less_group_means(d, w, pid, T), w)
 
     def _flight(self, Lk, valid, contact, dt):
         # each flight phase conserves L: its frames' deviation from the phase mean, leaving
@@ -806,18 +815,21 @@ class AngularMomentum(AbstractTerm):
             gap = jnp.minimum(i - last, nxt - i).astype(Lk.dtype) * dt
             fl = (valid > 0) & ~on & (gap > self.margin)
         start = fl & ~jnp.concatenate([jnp.zeros(1, bool), fl[:-1]])
-        pid = jnp.where(fl, jnp.cumsum(start), 0)
-        n = Lk.shape[0] + 1
+        pid = jnp.cumsum(start)
         w = fl.astype(Lk.dtype)
-        tot = jax.ops.segment_sum(Lk * w[:, None], pid, num_segments=n)
-        cnt = jax.ops.segment_sum(w, pid, num_segments=n)
-        mean = tot / jnp.maximum(cnt, 1.0)[:, None]
-        return self._standardise((Lk - mean[pid]) * w[:, None], w)
+        return self._standardise(_less_group_means(Lk, w, pid, T + 1), w)
 
     def _standardise(self, d, w):
         s = jnp.broadcast_to(jnp.asarray(self.sigma, d.dtype), (3,))
         r = d / s * w[:, None]
         return jnp.sqrt(self.weight) * prewhiten(r, self.rho, w)
+
+
+def _less_group_means(d, w, pid, n: int):
+    """``d`` (T, k) less the ``w``-weighted mean of its group ``pid`` (T,), times ``w``."""
+    tot = jax.ops.segment_sum(d * w[:, None], pid, num_segments=n)
+    cnt = jax.ops.segment_sum(w, pid, num_segments=n)
+    return (d - (tot / jnp.maximum(cnt, 1.0)[:, None])[pid]) * w[:, None]
 
 
 class MarkerError(AbstractTerm):
