@@ -948,24 +948,7 @@ def identify_segments(cfg, skel, trials, say, progress=True):
                 new.append(t)
                 continue
             f = math.sqrt(max(c["variance"] * c["tau"], 1e-12))
-            if isinstance(t, L.CoMTrajectory):
-                new.append(L.CoMTrajectory(t.weight, t.sigma * f, t.axes, t.integrator))
-            elif isinstance(t, L.AngularMomentum):
-                new.append(
-                    L.AngularMomentum(
-                        t.weight,
-                        t.sigma * f,
-                        flight_only=t.flight_only,
-                        margin=t.margin,
-                        window=t.window,
-                    )
-                )
-            else:
-                new.append(
-                    L.RootResidual(
-                        t.weight, t.sigma_force * f, t.sigma_moment * f, components=t.components
-                    )
-                )
+            new.append(t.rescaled(f))
             say(
                 f"segments: {t.name} SD scaled by {f:.2f} (residual variance "
                 f"{c['variance']:.3g}, correlation time {c['tau']:.1f} frames)"
@@ -1146,23 +1129,9 @@ def _refine_ml(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel)
     terms = []
     for t in loss.terms:
         c = ts.get(t.name)
-        if isinstance(t, L.CoMTrajectory) and c:
-            f = math.sqrt(max(c["variance"], 1e-12))
-            terms.append(L.CoMTrajectory(t.weight, t.sigma * f, t.axes, t.integrator, whitening(c)))
-        elif isinstance(t, L.RootResidual) and c:
-            f = math.sqrt(max(c["variance"], 1e-12))
-            terms.append(
-                L.RootResidual(
-                    t.weight,
-                    t.sigma_force * f,
-                    t.sigma_moment * f,
-                    rho=whitening(c),
-                    components=t.components,
-                )
-            )
-        elif isinstance(t, L.AngularMomentum) and c and not t.flight_only:
-            f = math.sqrt(max(c["variance"], 1e-12))
-            terms.append(L.AngularMomentum(t.weight, t.sigma * f, whitening(c), window=t.window))
+        # the flight-only angular momentum does not depend on the ML force
+        if c and t.sd_fields and not getattr(t, "flight_only", False):
+            terms.append(t.rescaled(math.sqrt(max(c["variance"], 1e-12)), whitening(c)))
         elif isinstance(t, L.Smoothness):
             terms.append(t)
     loss_b = L.Loss(tuple(terms))

@@ -486,6 +486,20 @@ def test_loss_term_gradients(mini, grad_problem, term):
         np.testing.assert_allclose(jvp(vec, d), fd, rtol=2e-6, atol=1e-8)
 
 
+def test_rescaled_terms_scale_their_sds_and_keep_the_rest():
+    rho = L.ar_whitening(np.tile([1.0, 0.6, 0.3], (6, 1)), 2)
+    r = L.RootResidual(2.0, 10.0, 3.0, components=(0, 2, 4)).rescaled(1.5, rho)
+    assert (r.weight, r.sigma_force, r.sigma_moment, r.components) == (2.0, 15.0, 4.5, (0, 2, 4))
+    assert r.rho is rho
+    c = L.CoMTrajectory(1.0, (1e-3, 2e-3, 4e-3), axes=(0, 1), integrator="trapezoid")
+    c2 = c.rescaled(2.0)
+    np.testing.assert_allclose(c2.sigma, (2e-3, 4e-3, 8e-3))
+    assert (c2.axes, c2.integrator, c2.rho) == ((0, 1), "trapezoid", 0.0)
+    a = L.AngularMomentum(1.0, 0.5, flight_only=True, margin=0.1, window=0.3).rescaled(3.0)
+    assert (a.sigma, a.flight_only, a.margin, a.window) == (1.5, True, 0.1, 0.3)
+    assert L.Smoothness(1.0, 20.0).rescaled(5.0).sigma == 20.0  # not a data term
+
+
 def test_row_layout_is_the_stacking_order_of_the_terms(mini, grad_problem):
     # the terms' rows lie in the order of the loss's terms (not the sorted names)
     pm, batch, vec, unravel = grad_problem

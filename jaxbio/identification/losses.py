@@ -31,6 +31,7 @@ Sign and frame conventions follow jaxbio: world frame z up, x forward, y left; f
 moments in N m, lengths in m.
 """
 
+import dataclasses
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -506,13 +507,10 @@ def centroidal_momentum(skel: Skeleton, motion: BodyMotion):
     if motion.v is None:
         raise ValueError("centroidal_momentum needs `motion.v` (body_motion computes it)")
     R, w = motion.R, motion.w
-    r = jnp.einsum("bij,bj->bi", R, skel.com)
-    c_b = motion.p + r
-    v_b = motion.v + jnp.cross(w, r)
+    c_b, c = segment_com(skel, motion)
+    v_b = motion.v + jnp.cross(w, c_b - motion.p)
     m = skel.mass
-    M = m.sum()
-    c = (m[:, None] * c_b).sum(0) / M
-    vc = (m[:, None] * v_b).sum(0) / M
+    vc = (m[:, None] * v_b).sum(0) / m.sum()
     w_b = jnp.einsum("bji,bj->bi", R, w)
     spin = jnp.einsum("bij,bjk,bk->bi", R, skel.inertia, w_b)
     orbit = m[:, None] * jnp.cross(c_b - c, v_b - vc)
@@ -679,6 +677,22 @@ class AbstractTerm(eqx.Module):
     weight: eqx.AbstractVar[float]
     scope: ClassVar[str] = "trial"
     name: ClassVar[str] = "term"
+    sd_fields: ClassVar[tuple[str, ...]] = ()  # nominal SDs of a data term, see `rescaled`
+
+    def rescaled(self, factor: float, rho=None):
+        """A copy with the nominal SDs (``sd_fields``) times ``factor``.
+
+        With ``rho`` given, also with that time whitening (the reweighting and the GLS
+        re-estimate of ``jaxbio identify`` use this).
+        """
+        kw = {
+            n: tuple(x * factor for x in v) if isinstance(v, tuple) else v * factor
+            for n in self.sd_fields
+            for v in [getattr(self, n)]
+        }
+        if rho is not None:
+            kw["rho"] = rho
+        return dataclasses.replace(self, **kw)
 
 
 class CoMTrajectory(AbstractTerm):
@@ -699,6 +713,7 @@ class CoMTrajectory(AbstractTerm):
     integrator: str = eqx.field(static=True, default="numerov")
     rho: float | np.ndarray = 0.0
     name: ClassVar[str] = "com_trajectory"
+    sd_fields: ClassVar[tuple[str, ...]] = ("sigma",)
 
     def residuals(self, ctx: TrialContext):
         """(T, naxes) standardised CoM differences of one trial."""
@@ -731,6 +746,7 @@ class RootResidual(AbstractTerm):
     rho: float | np.ndarray = 0.0
     components: tuple[int, ...] = eqx.field(static=True, default=(0, 1, 2, 3, 4, 5))
     name: ClassVar[str] = "root_residual"
+    sd_fields: ClassVar[tuple[str, ...]] = ("sigma_force", "sigma_moment")
 
     def residuals(self, ctx: TrialContext):
         """(T, 6) standardised root residuals of one trial."""
@@ -782,6 +798,7 @@ class AngularMomentum(AbstractTerm):
     margin: float = 0.0
     window: float = eqx.field(static=True, default=0.0)
     name: ClassVar[str] = "angular_momentum"
+    sd_fields: ClassVar[tuple[str, ...]] = ("sigma",)
 
     def residuals(self, ctx: TrialContext):
         """(T, 3) standardised angular momentum differences of one trial."""
