@@ -676,6 +676,37 @@ def test_ml_force_standard_errors_are_the_propagated_covariance(mini, recovery):
         assert np.all(unc.ml_total_se[k] < np.sqrt(var_c.sum(1)))
 
 
+def test_residual_variance_counts_only_the_frames_a_term_keeps(mini, recovery):
+    # the root residuals are left out around contact changes: the variance that scales the
+    # term's SD is their mean square over the frames kept, against the objective's value
+    from jaxbio.identification.uncertainty import gauss_newton
+
+    _, trials = recovery
+    tr = [dict(t) for t in trials]
+    c = tr[0]["contact"].copy()
+    c[40:60, 1] = 0.0  # the left contact lifts off and comes back: two changes
+    tr[0]["contact"] = c
+    rng = np.random.default_rng(3)
+    for t in tr:  # residuals everywhere (consistent loads would leave none)
+        t["force"] = t["force"] + rng.normal(0.0, 5.0, t["force"].shape)
+    batch = L.make_batch(
+        tr, mini, contact_bodies=("r_foot", "l_foot"), knot_spacing=0.04, transition_mask=0.05
+    )
+    pm = PM.param_map(mini, ntrial=batch.ntrial, ncontact=2, nbasis=batch.nbasis)
+    com = np.asarray(jax.vmap(jax.vmap(lambda mo: L.segment_com(mini, mo)[1]))(batch.motion))
+    th = pm.init(mini, jnp.asarray(com[:, 0]), jnp.zeros_like(jnp.asarray(com[:, 0])))
+    loss = L.Loss((L.RootResidual(1.0, 10.0, 2.0), L.Prior(1.0)))
+    unc = gauss_newton(pm, loss, batch, th, skeleton=mini)
+    kept = np.asarray(batch.valid) * np.asarray(batch.root_weight)
+    assert 0 < kept.sum() < np.asarray(batch.valid).sum()  # frames were left out
+    ts = unc.term_scale["root_residual"]
+    assert ts["n"] == int(kept.sum()) * 6
+    rr_only = L.Loss((L.RootResidual(1.0, 10.0, 2.0),))
+    ss = 2.0 * float(rr_only.value(pm, mini, th, batch))
+    np.testing.assert_allclose(ts["variance"], ss / (kept.sum() * 6), rtol=1e-10)
+    np.testing.assert_allclose(np.mean(ts["col_variance"]), ts["variance"], rtol=1e-10)
+
+
 def test_nan_gives_diverged_status(mini, recovery):
     _, trials = recovery
     bad = [dict(t) for t in trials]

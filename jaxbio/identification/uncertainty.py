@@ -7,7 +7,9 @@ Gauss-Newton Hessian, the covariance is the sandwich
     Cov(theta) = H^-1 (sum_k c_k J_k^T J_k) H^-1,
 
 where ``c_k = s_k^2 tau_k`` scales data block ``k`` by its residual variance ``s_k^2`` (mean
-square of the standardised residuals at the optimum) and by its correlation time ``tau_k =
+square of the standardised residuals at the optimum, over the entries the term does not leave
+out: a frame a term gives zero weight, such as the root residuals near contact changes or a
+marker not seen, is not counted) and by its correlation time ``tau_k =
 (1 + rho) / (1 - rho)`` (AR(1) estimate from the lag-1 autocorrelation ``rho`` of the residuals
 along time, clipped to [1, T/5]): residuals of CoM trajectories (integrated force noise) and
 of filtered data are strongly autocorrelated, and treating them as independent would shrink the
@@ -32,7 +34,6 @@ from .losses import Loss, TrialBatch
 from .params import ParamMap
 
 _TIME_TERMS = ("com_trajectory", "root_residual", "angular_momentum", "marker_error")
-_PHASE_TERMS = ("angular_momentum",)
 
 
 @dataclass
@@ -185,10 +186,12 @@ def gauss_newton(
         if n and name in _TIME_TERMS:
             T, k = shape
             rb = blk.reshape(B, T, k)
-            if name in _PHASE_TERMS:  # residuals in some phases only: their frames count
-                nrow = float(np.sum((np.abs(rb) > 0).any(-1) & (valid > 0)) * k)
-            else:
-                nrow = float(valid.sum() * k)
+            # only the entries that carry a residual count: a term gives exactly zero where
+            # it leaves a frame out (root residuals near contact changes, markers not seen,
+            # the angular momentum outside flight), and counting those would shrink the
+            # variance by the fraction left out
+            act = (rb != 0) & (valid[..., None] > 0)
+            nrow = float(act.sum())
             var = float(np.sum(rb * rb) / max(nrow, 1.0))
             tau, rho = _ar1_tau(rb, valid)
             c = var * tau if scale else 1.0
@@ -199,7 +202,7 @@ def gauss_newton(
                 "n": int(nrow),
                 "acf": _acf(rb, valid).tolist(),
                 "col_variance": (
-                    np.sum(rb * rb, axis=(0, 1)) / max(float(valid.sum()), 1.0)
+                    np.sum(rb * rb, axis=(0, 1)) / np.maximum(act.sum(axis=(0, 1)), 1)
                 ).tolist(),
             }
             c_row[a : a + n] = c
