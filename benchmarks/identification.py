@@ -4,7 +4,9 @@ One "step" is what ``jaxbio.identification.fit`` runs per iteration, jitted over
 batch: for ``adam`` the objective (CoM trajectory + root residuals + smoothness + priors), its
 gradient by reverse mode and an optax Adam update; for ``lm`` the residuals, the block Jacobian
 by forward mode, the Schur-complement solve of the damped normal equations and the trial
-objective. Free parameters: 18 masses (total fixed), 54 CoM offsets, and per trial the initial
+objective, as ``fit`` runs them: two programs, the Jacobians (shared with the uncertainty and
+the smoothing evidence) and the update; ``lm_fused`` is the same step as one program, for
+comparison. Free parameters: 18 masses (total fixed), 54 CoM offsets, and per trial the initial
 CoM state and cubic-spline medial-lateral forces of two contacts (knots every 40 ms).
 
     python benchmarks/identification.py                      # default sweep, both steps
@@ -79,7 +81,14 @@ def run(ntrial, nframe, dtype, step, steps, repeat, model):
     import jaxbio
     from jaxbio.identification import losses as L
     from jaxbio.identification import params as PM
-    from jaxbio.identification.fit import Problem, _lm_step, make_flat
+    from jaxbio.identification.fit import (
+        Problem,
+        _jacobians,
+        _lm_step,
+        _lm_update,
+        make_flat,
+        program,
+    )
 
     skel = jaxbio.load_mjcf(str(model), warn=False)
     skel = skel.astype(jnp.float32) if dtype == "float32" else skel
@@ -110,11 +119,17 @@ def run(ntrial, nframe, dtype, step, steps, repeat, model):
         c, r = _bench(adam_step, (prob, params, state), steps, repeat)
         rows.append(("adam", c, r))
     if step in ("lm", "both"):
-        lm = jax.jit(_lm_step)
+        jac, update = program(_jacobians), program(_lm_update)
+
+        def lm(prob, g, t, lam, nu):
+            return update(prob, g, t, lam, nu, *jac(prob, g, t))
+
         lam = jnp.asarray(1e-4, g.dtype)
         nu = jnp.asarray(2.0, g.dtype)
         c, r = _bench(lm, (prob, g, t, lam, nu), max(1, steps // 10), repeat)
         rows.append(("lm", c, r))
+        c, r = _bench(jax.jit(_lm_step), (prob, g, t, lam, nu), max(1, steps // 10), repeat)
+        rows.append(("lm_fused", c, r))
     return nparam, rows
 
 
@@ -139,12 +154,12 @@ def main(argv=None):
     print(
         f"device: {dev.device_kind} ({dev.platform}), dtype {args.dtype}, model {Path(args.model).name}"
     )
-    print(f"{'step':>5} {'trials':>6} {'frames':>6} {'params':>7} {'compile_s':>9} {'steps/s':>9}")
+    print(f"{'step':>8} {'trials':>6} {'frames':>6} {'params':>7} {'compile_s':>9} {'steps/s':>9}")
     for nt in trials:
         for nf in frames:
             nparam, rows = run(nt, nf, args.dtype, args.step, args.steps, args.repeat, args.model)
             for name, c, r in rows:
-                print(f"{name:>5} {nt:>6} {nf:>6} {nparam:>7} {c:>9.2f} {r:>9.2f}", flush=True)
+                print(f"{name:>8} {nt:>6} {nf:>6} {nparam:>7} {c:>9.2f} {r:>9.2f}", flush=True)
 
 
 if __name__ == "__main__":

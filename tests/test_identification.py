@@ -783,6 +783,41 @@ def test_checkpoint_resume_reproduces(mini, recovery, tmp_path, optimiser):
         fit(pm2, loss, batch, opt, max_steps=6, checkpoint_path=path, **{**kw, "theta0": None})
 
 
+def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, recovery):
+    # the reweighted refit and the ML force's re-estimates are fits of the same structure with
+    # other values (SDs, starting point): they run the programs the first fit compiled
+    import importlib
+
+    F = importlib.import_module("jaxbio.identification.fit")  # the module, not the function
+
+    _, trials = recovery
+    batch, pm, th0 = _dyn_setup(mini, trials[:1])
+    loss = L.Loss((L.CoMTrajectory(1.0, 1e-3), L.RootResidual(1.0, 2.0, 0.5), L.Prior(1.0)))
+    kw = dict(skeleton=mini, max_steps=2, tol=0.0, progress=False)
+    first = fit(pm, loss, batch, theta0=th0, **kw)
+    progs = [F.program(f, False) for f in (F._jacobians, F._lm_update, F._objective)]
+    sizes = [p._cache_size() for p in progs]
+    assert min(sizes) >= 1
+    loss2 = L.Loss(tuple(t.rescaled(2.0) if t.sd_fields else t for t in loss.terms))
+    again = fit(pm, loss2, batch, theta0=first.theta, **kw)
+    assert again.uncertainty is not None
+    assert [p._cache_size() for p in progs] == sizes
+    # the flat views of two fits have one static structure, and unravel as ravel_pytree does
+    f1, f2 = F.make_flat(th0, batch.ntrial), F.make_flat(first.theta, batch.ntrial)
+    assert jax.tree_util.tree_structure(f1) == jax.tree_util.tree_structure(f2)
+    for tree, unravel in ((th0["body"], f1.unravel_g), (first.theta["trial"], f1.unravel_t)):
+        if unravel is f1.unravel_t:
+            tree = jax.tree_util.tree_map(lambda x: x[0], tree)
+        v, ref = ravel_pytree(tree)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(ref(v)), jax.tree_util.tree_leaves(unravel(v)), strict=True
+        ):
+            assert a.shape == b.shape and a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="flat vector"):
+        f1.unravel_g(jnp.zeros(f1.n_g + 1))
+
+
 @pytest.mark.slow
 def test_adam_lbfgs_decreases(mini, recovery):
     from jaxbio.identification.fit import AdamLBFGS

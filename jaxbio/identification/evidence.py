@@ -44,13 +44,13 @@ def _trial_blocks(param_map, loss, batch, theta, skeleton):
 
     The second-difference rows (one per knot and contact) are divided by the current scale.
     """
-    from .fit import Problem, jit, make_flat
+    from .fit import Problem, jacobians, make_flat
 
     B = batch.ntrial
     flat = make_flat(theta, B)
     problem = Problem(param_map, loss, skeleton, batch, flat)
     g, t = flat.split(theta)
-    rt, _, _, Jtt, _ = jit(lambda p, g_, t_: p.jacobians(g_, t_))(problem, g, t)
+    rt, _, _, Jtt, _ = jacobians(problem, g, t)
     rt, Jtt = np.asarray(rt, float), np.asarray(Jtt, float)
     C, K = batch.ncontact, batch.nbasis
     s0, shape = loss.trial_row_layout(param_map, skeleton, theta, batch)["smoothness"]

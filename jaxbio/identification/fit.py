@@ -84,6 +84,18 @@ def jit(fun, *, fast_compile: bool = False, static_argnums=()):
     return call
 
 
+@functools.cache
+def program(fun, fast_compile: bool = False):
+    """The one jitted program of a module-level function ``fun`` (see :func:`jit`).
+
+    Every ``fit`` of a problem with the same structure (the same static fields and array
+    shapes: a reweighted refit, the ML force's re-estimates, the uncertainty at the optimum)
+    then runs the program traced and compiled the first time, instead of compiling its own.
+    Only for functions defined once (not lambdas or closures, which would accumulate).
+    """
+    return jit(fun, fast_compile=fast_compile)
+
+
 @dataclass(frozen=True)
 class LevenbergMarquardt:
     """Levenberg-Marquardt settings.
@@ -144,11 +156,49 @@ class Solution(eqx.Module):
 
 
 # ---- flat views ---------------------------------------------------------------------------
+class _Unravel:
+    """The inverse of ``ravel_pytree`` for one pytree structure, hashable by that structure.
+
+    ``ravel_pytree``'s own unravel is a new closure per call, and as a static field of
+    :class:`Flat` it made every :class:`Problem` a new static key: each ``fit`` traced and
+    compiled its programs again, even for a problem of the same structure (the reweighted
+    refit, the ML force's re-estimates). Two of these compare equal when the tree structure,
+    leaf shapes and dtypes do, so the compiled programs are reused.
+    """
+
+    __slots__ = ("treedef", "shapes", "dtypes")
+
+    def __init__(self, tree):
+        leaves, self.treedef = jax.tree_util.tree_flatten(tree)
+        self.shapes = tuple(tuple(np.shape(x)) for x in leaves)
+        self.dtypes = tuple(np.dtype(jnp.result_type(x)) for x in leaves)
+
+    def _key(self):
+        return (self.treedef, self.shapes, self.dtypes)
+
+    def __eq__(self, other):
+        return isinstance(other, _Unravel) and self._key() == other._key()
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __call__(self, v):
+        sizes = [int(np.prod(s)) for s in self.shapes]
+        if v.shape != (sum(sizes),):
+            raise ValueError(f"expected a flat vector of {sum(sizes)} values, got {v.shape}")
+        parts = jnp.split(v, np.cumsum(sizes)[:-1].tolist()) if sizes else []
+        leaves = [
+            jnp.reshape(x, sh).astype(dt)
+            for x, sh, dt in zip(parts, self.shapes, self.dtypes, strict=True)
+        ]
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
 class Flat(eqx.Module):
     """Flattening of ``theta`` into (shared vector g, per-trial matrix t) and back."""
 
-    unravel_g: object = eqx.field(static=True)
-    unravel_t: object = eqx.field(static=True)
+    unravel_g: _Unravel = eqx.field(static=True)
+    unravel_t: _Unravel | None = eqx.field(static=True)
     n_g: int = eqx.field(static=True)
     n_t: int = eqx.field(static=True)
     ntrial: int = eqx.field(static=True)
@@ -171,14 +221,13 @@ class Flat(eqx.Module):
 
 def make_flat(theta, ntrial: int) -> Flat:
     """The :class:`Flat` view of ``theta``'s structure."""
-    g, ug = ravel_pytree(theta["body"])
+    g = ravel_pytree(theta["body"])[0]
     if theta["trial"]:
         t0 = jax.tree_util.tree_map(lambda x: x[0], theta["trial"])
-        tv, ut = ravel_pytree(t0)
-        n_t = int(tv.size)
+        ut, n_t = _Unravel(t0), int(ravel_pytree(t0)[0].size)
     else:
         ut, n_t = None, 0
-    return Flat(ug, ut, int(g.size), n_t, int(ntrial))
+    return Flat(_Unravel(theta["body"]), ut, int(g.size), n_t, int(ntrial))
 
 
 def _batch_slice(batch, k):
@@ -291,8 +340,21 @@ def schur_solve(grad_g, grad_t, Hgg, Hgt, Htt, lam):
     return dg, dt, Dg, Dt
 
 
-def _lm_step(problem: Problem, g, t, lam, nu):
-    rt, rg, Jtg, Jtt, Jg = problem.jacobians(g, t)
+def _objective(problem: Problem, g, t):
+    return problem.objective(g, t)
+
+
+def _jacobians(problem: Problem, g, t):
+    return problem.jacobians(g, t)
+
+
+def jacobians(problem: Problem, g, t, *, fast_compile: bool = False):
+    """``problem.jacobians(g, t)`` by the program the Levenberg-Marquardt steps also run."""
+    return program(_jacobians, fast_compile)(problem, g, t)
+
+
+def _lm_update(problem: Problem, g, t, lam, nu, rt, rg, Jtg, Jtt, Jg):
+    """One damped Gauss-Newton step from the residuals and Jacobian blocks at (g, t)."""
     L = 0.5 * (jnp.sum(rt * rt) + jnp.sum(rg * rg))
     gg, gt, Hgg, Hgt, Htt = normal_equations(rt, rg, Jtg, Jtt, Jg)
     dg, dt, Dg, Dt = schur_solve(gg, gt, Hgg, Hgt, Htt, lam)
@@ -319,6 +381,15 @@ def _lm_step(problem: Problem, g, t, lam, nu):
         gn,
         pred,
     )
+
+
+def _lm_step(problem: Problem, g, t, lam, nu):
+    """A Levenberg-Marquardt step as one function: the Jacobians, then :func:`_lm_update`.
+
+    ``fit`` runs the two parts as two programs, so that the Jacobian program is shared with
+    the uncertainty and the smoothing evidence, and a rejected step reuses its Jacobians.
+    """
+    return _lm_update(problem, g, t, lam, nu, *problem.jacobians(g, t))
 
 
 # ---- checkpoints --------------------------------------------------------------------------
@@ -524,8 +595,9 @@ def fit(
 
 
 def _run_lm(problem, g, t, opt, max_steps, tol, every, path, resume, progress, fast):
-    step_fn = jit(_lm_step, fast_compile=fast)
-    obj = jit(lambda p, g, t: p.objective(g, t), fast_compile=fast)
+    jac_fn = program(_jacobians, fast)
+    update_fn = program(_lm_update, fast)
+    obj = program(_objective, fast)
     dtype = g.dtype
     state = {
         "g": g,
@@ -545,8 +617,13 @@ def _run_lm(problem, g, t, opt, max_steps, tol, every, path, resume, progress, f
     status, message = "max_steps", f"reached max_steps={max_steps}"
     if not np.isfinite(hist[0]):
         status, message = "diverged", "the objective at the starting point is not finite"
+    jac = None
     while status == "max_steps" and step < max_steps:
-        g2, t2, lam_used, nu, L, L2, ok, finite, gn, pred = step_fn(problem, g, t, lam, nu)
+        if jac is None:  # a rejected step leaves (g, t), and so their Jacobians, as they were
+            jac = jac_fn(problem, g, t)
+        g2, t2, lam_used, nu, L, L2, ok, finite, gn, pred = update_fn(problem, g, t, lam, nu, *jac)
+        if bool(ok):
+            jac = None
         lam_prev, lam = lam, lam_used
         if not bool(finite):
             status = "diverged"

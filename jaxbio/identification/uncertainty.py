@@ -170,10 +170,9 @@ def gauss_newton(
         )
     problem = Problem(param_map, loss, skeleton, trials, flat)
     g, t = flat.split(theta)
-    from .fit import jit
+    from .fit import jacobians
 
-    jac = jit(lambda p, g_, t_: p.jacobians(g_, t_), fast_compile=fast_compile)
-    rt, rg, Jtg, Jtt, Jg = jac(problem, g, t)
+    rt, rg, Jtg, Jtt, Jg = jacobians(problem, g, t, fast_compile=fast_compile)
     rt, rg = np.asarray(rt), np.asarray(rg)
     Jtg, Jtt, Jg = np.asarray(Jtg), np.asarray(Jtt), np.asarray(Jg)
     B, m_t = rt.shape
@@ -382,7 +381,7 @@ def two_step_trial_cov(
     Returns:
         The added covariance per trial (B, n_t, n_t).
     """
-    from .fit import Problem, jit, make_flat
+    from .fit import Problem, jacobians, make_flat
 
     flat = make_flat(theta, trials.ntrial)
     cov_g = np.asarray(global_cov, float)
@@ -393,7 +392,7 @@ def two_step_trial_cov(
         )
     problem = Problem(param_map, loss, skeleton, trials, flat)
     g, t = flat.split(theta)
-    _, _, Jtg, Jtt, _ = jit(lambda p, g_, t_: p.jacobians(g_, t_), fast_compile=True)(problem, g, t)
+    _, _, Jtg, Jtt, _ = jacobians(problem, g, t, fast_compile=True)
     Jtg, Jtt = np.asarray(Jtg, float), np.asarray(Jtt, float)
     out = np.zeros((trials.ntrial, flat.n_t, flat.n_t))
     for b in range(trials.ntrial):
