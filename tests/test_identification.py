@@ -852,6 +852,26 @@ def test_float32_loss_keeps_dtype(mini, recovery):
     assert v.dtype == jnp.float32 and np.isfinite(v)
 
 
+def test_float32_fit_agrees_with_float64(mini, recovery):
+    # float64 is the default for identification; a float32 fit must work too and land near it
+    _, trials = recovery
+    batch, pm, th0 = _dyn_setup(mini, trials[:1], mass_sd=0.2, com_sd=0.02)
+    loss = _noisy_data_loss()
+    kw = dict(max_steps=6, tol=1e-6, progress=False, fast_compile=True)
+    ref = fit(pm, loss, batch, skeleton=mini, theta0=th0, **kw)
+    f32 = lambda x: x.astype(jnp.float32) if eqx_is_float(x) else x  # noqa: E731
+    m32 = jax.tree_util.tree_map(f32, mini)
+    b32 = jax.tree_util.tree_map(f32, batch)
+    pm32 = jax.tree_util.tree_map(f32, pm)
+    sol = fit(pm32, loss, b32, skeleton=m32, theta0=jax.tree_util.tree_map(f32, th0), **kw)
+    assert sol.status != "diverged", sol.message
+    assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(sol.theta))
+    # (measured: masses 2.5e-4 relative, CoMs 3.4e-5 m apart)
+    np.testing.assert_allclose(sol.skeleton.mass, ref.skeleton.mass, rtol=2e-3)
+    np.testing.assert_allclose(pm32.coms(sol.theta, m32), pm.coms(ref.theta, mini), atol=5e-4)
+    assert np.all(np.isfinite(sol.uncertainty.se[np.isfinite(ref.uncertainty.se)]))
+
+
 def eqx_is_float(x):
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)
 
