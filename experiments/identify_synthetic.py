@@ -86,7 +86,7 @@ def main(argv=None) -> int:
             + " ".join(f"{a:5.2f}" for a in s)
         )
     if "joint_centres" in te:
-        print("joint-centre errors [mm] (x y z; * = flagged not excited):")
+        print("joint-centre errors [mm] (x y z; * = flagged not excited; SE):")
         for r in te["joint_centres"]:
             print(
                 f"  {r['body']:12s} "
@@ -94,6 +94,8 @@ def main(argv=None) -> int:
                     f"{a:+6.2f}{'*' if f else ' '}"
                     for a, f in zip(r["error_mm"], r["flagged"], strict=True)
                 )
+                + "  SE "
+                + " ".join(f"{a:5.2f}" for a in r["se_mm"])
             )
     print(f"\ntotal {summary['elapsed_s']:.1f} s; outputs in {out}")
     return 0

@@ -1971,6 +1971,9 @@ def _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg=None):
                     "body": n,
                     "error_mm": (1000 * e).tolist(),
                     "se_mm": (1000 * np.asarray(s)).tolist(),
+                    "within_2se": [
+                        bool(abs(e[j]) <= 2 * s[j]) if np.isfinite(s[j]) else None for j in range(3)
+                    ],
                     "flagged": fl,
                     "max_excited_error_mm": 1000 * max(ex) if ex else None,
                 }
@@ -1994,6 +1997,8 @@ def _truth_errors(base, skel_k, truth, dyn, pm, kin_sol, cfg=None):
         out["targets"]["joint_max_excited_error_mm"] = float(
             max((r["max_excited_error_mm"] or 0.0) for r in out["joint_centres"])
         )
+        cover = [w for r in out["joint_centres"] for w in r["within_2se"] if w is not None]
+        out["targets"]["joint_coverage_2se"] = float(np.mean(cover)) if cover else None
     if out.get("joint_axes"):
         free = [r for r in out["joint_axes"] if r["free"]]
         if free:
@@ -2589,9 +2594,11 @@ def results_table(summary: dict) -> str:
             f"{100 * t['mass_coverage_2se']:.0f} %, CoMs {100 * t['com_coverage_2se']:.0f} %"
         )
         if "joint_max_excited_error_mm" in t:
+            cov = t.get("joint_coverage_2se")
             lines.append(
                 "max joint-centre error (excited components): "
                 f"{t['joint_max_excited_error_mm']:.2f} mm"
+                + (f"; 2-SE coverage {100 * cov:.0f} % of components" if cov is not None else "")
             )
         for r in te.get("joint_axes", []):
             se = f", SE {r['se_deg']:.2f} deg" if r["se_deg"] is not None else " (not freed)"
