@@ -1007,6 +1007,7 @@ def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel
     """
     import equinox as eqx
     import jax
+    import jax.numpy as jnp
 
     from .identification import losses as L
 
@@ -1016,7 +1017,10 @@ def _check_axis(cfg, sol, pm, loss, batch, say, progress, opt, trials, base_skel
         return sol
     ax = 1 - ml
     name = "xyz"[ax]
-    batch_c = dataclasses.replace(batch, ml_axis=ax, smooth_scale=None)
+    # the same batch but for the axis (an array: the programs compiled for the ML force run)
+    batch_c = dataclasses.replace(
+        batch, ml_axis=jnp.full_like(batch.ml_axis, ax), smooth_scale=None
+    )
     # the check's spline coefficients start at zero (not at the ML force's)
     tr0 = sol.theta["trial"]
     th0 = {"body": sol.theta["body"], "trial": {**tr0, "ml": np.zeros_like(tr0["ml"])}}

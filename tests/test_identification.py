@@ -663,7 +663,7 @@ def test_ml_force_standard_errors_are_the_propagated_covariance(mini, recovery):
         def ml(v, bk=bk, unravel=unravel):
             tr = jax.tree_util.tree_map(lambda x: x[None], unravel(v))
             tp = jax.tree_util.tree_map(lambda x: x[0], pm.trial_params({"trial": tr}))
-            return L.total_forces(bk, tp)[..., batch.ml_axis]  # (T, C)
+            return L.total_forces(bk, tp)[..., int(batch.ml_axis[0])]  # (T, C)
 
         J = np.asarray(jax.jacfwd(ml)(vec))  # (T, C, n_t)
         C = unc.trial_cov[k]
@@ -796,12 +796,22 @@ def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, r
     kw = dict(skeleton=mini, max_steps=2, tol=0.0, progress=False)
     first = fit(pm, loss, batch, theta0=th0, **kw)
     progs = [F.program(f, False) for f in (F._jacobians, F._lm_update, F._objective)]
-    sizes = [p._cache_size() for p in progs]
+    kept = {k: v for k, v in F._PROGRAMS.items() if k[0] in (F._jacobians, F._lm_update)}
+    sizes = [p.structures() for p in progs]
     assert min(sizes) >= 1
+    traced = {k: v._cache_size() for k, v in kept.items()}
     loss2 = L.Loss(tuple(t.rescaled(2.0) if t.sd_fields else t for t in loss.terms))
     again = fit(pm, loss2, batch, theta0=first.theta, **kw)
     assert again.uncertainty is not None
-    assert [p._cache_size() for p in progs] == sizes
+    assert [p.structures() for p in progs] == sizes
+    # the same programs ran, and traced nothing new
+    assert all(F._PROGRAMS.get(k) is v for k, v in kept.items())
+    assert {k: v._cache_size() for k, v in kept.items()} == traced
+    # programs beyond PROGRAM_SLOTS structures are dropped, least recently used first
+    n0 = len(F._PROGRAMS)
+    assert n0 <= F.PROGRAM_SLOTS
+    F.clear_programs()
+    assert len(F._PROGRAMS) == 0
     # the flat views of two fits have one static structure, and unravel as ravel_pytree does
     f1, f2 = F.make_flat(th0, batch.ntrial), F.make_flat(first.theta, batch.ntrial)
     assert jax.tree_util.tree_structure(f1) == jax.tree_util.tree_structure(f2)
@@ -816,6 +826,21 @@ def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, r
             np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="flat vector"):
         f1.unravel_g(jnp.zeros(f1.n_g + 1))
+
+
+def test_programs_are_kept_for_the_most_recent_structures(monkeypatch):
+    import importlib
+
+    F = importlib.import_module("jaxbio.identification.fit")
+    monkeypatch.setattr(F, "PROGRAM_SLOTS", 2)
+    F.clear_programs()
+    p = F.program(jnp.sin)
+    for n in (1, 2, 3, 2):
+        np.testing.assert_allclose(p(jnp.full(n, 0.5)), np.sin(np.full(n, 0.5)))
+    assert p.structures() == 2
+    # the 1-vector's program went first; the 2-vector's was used last
+    assert [k[3][0][0] for k in F._PROGRAMS] == [(3,), (2,)]
+    F.clear_programs()
 
 
 @pytest.mark.slow

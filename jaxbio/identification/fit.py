@@ -20,6 +20,7 @@ values (status ``"diverged"``: the last finite iterate is kept, NaN is never ret
 estimate), writes checkpoints atomically and resumes from them.
 """
 
+import collections
 import functools
 import os
 import sys
@@ -84,16 +85,59 @@ def jit(fun, *, fast_compile: bool = False, static_argnums=()):
     return call
 
 
-@functools.cache
-def program(fun, fast_compile: bool = False):
-    """The one jitted program of a module-level function ``fun`` (see :func:`jit`).
+# compiled programs of this many (function, argument structure) pairs are kept, least
+# recently used first out: enough for the stages of `jaxbio identify` to reuse theirs, few
+# enough that a session of many different fits (a test suite) does not keep every program
+PROGRAM_SLOTS = 12
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
 
-    Every ``fit`` of a problem with the same structure (the same static fields and array
-    shapes: a reweighted refit, the ML force's re-estimates, the uncertainty at the optimum)
-    then runs the program traced and compiled the first time, instead of compiling its own.
-    Only for functions defined once (not lambdas or closures, which would accumulate).
+
+class _Program:
+    """A module-level function run as a jitted program shared by every call of one structure.
+
+    The program is keyed by the function and the structure of its arguments (pytree
+    structure with static fields, leaf shapes and dtypes), so a reweighted refit, the ML
+    force's re-estimates and the uncertainty at the optimum run the program that the first
+    fit of that structure compiled.
     """
-    return jit(fun, fast_compile=fast_compile)
+
+    def __init__(self, fun, fast_compile: bool):
+        self.fun, self.fast_compile = fun, fast_compile
+
+    def __call__(self, *args):
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        key = (
+            self.fun,
+            self.fast_compile,
+            treedef,
+            tuple((np.shape(x), x.dtype if hasattr(x, "dtype") else type(x)) for x in leaves),
+        )
+        prog = _PROGRAMS.get(key)
+        if prog is None:
+            prog = _PROGRAMS[key] = jit(self.fun, fast_compile=self.fast_compile)
+            while len(_PROGRAMS) > PROGRAM_SLOTS:
+                _PROGRAMS.popitem(last=False)
+        else:
+            _PROGRAMS.move_to_end(key)
+        return prog(*args)
+
+    def structures(self) -> int:
+        """How many argument structures of this function have a program kept."""
+        return sum(k[0] is self.fun and k[1] == self.fast_compile for k in _PROGRAMS)
+
+
+@functools.cache
+def program(fun, fast_compile: bool = False) -> _Program:
+    """The shared jitted program of a module-level function ``fun`` (see :class:`_Program`).
+
+    Only for functions defined once (not lambdas or closures, which would never match).
+    """
+    return _Program(fun, fast_compile)
+
+
+def clear_programs() -> None:
+    """Drop every kept program (their compiled code is freed with them)."""
+    _PROGRAMS.clear()
 
 
 @dataclass(frozen=True)

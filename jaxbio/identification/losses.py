@@ -39,7 +39,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from ..kinematics import forward_kinematics
 from ..skeleton import Skeleton
@@ -96,7 +96,9 @@ class TrialBatch(eqx.Module):
         moment: free moment of each contact [N m], (B, T, C, 3).
         contact: 1 while the contact is loaded, (B, T, C).
         basis: spline basis of the medial-lateral force, (B, T, K) (K may be 0).
-        ml_axis: world axis of the estimated force component (static, 1 = y).
+        ml_axis: world axis of the estimated force component per trial (B,) (1 = y). An
+            array, not a static field, so that estimating another axis (the SE check on the
+            measured AP force) runs the programs compiled for the ML axis.
         estimate_ml: whether the medial-lateral force is estimated (the measured component
             along ``ml_axis`` is then ignored) (static).
         markers: measured markers [m], (B, T, M, 3), zeros where missing.
@@ -122,7 +124,7 @@ class TrialBatch(eqx.Module):
     moment: Float[Array, "B T C 3"]
     contact: Float[Array, "B T C"]
     basis: Float[Array, "B T K"]
-    ml_axis: int = eqx.field(static=True, default=1)
+    ml_axis: Int[Array, " B"]
     estimate_ml: bool = eqx.field(static=True, default=False)
     markers: Float[Array, "B T M 3"] | None = None
     marker_weight: Float[Array, "B T M"] | None = None
@@ -415,7 +417,7 @@ def make_batch(
         moment=stack("moment", (C, 3)),
         contact=stack("contact", (C,)),
         basis=jnp.asarray(np.stack(basis)),
-        ml_axis=int(ml_axis),
+        ml_axis=jnp.full((len(trials),), int(ml_axis), jnp.int32),
         estimate_ml=bool(estimate_ml),
         markers=markers,
         marker_weight=weight,
@@ -456,7 +458,7 @@ def total_forces(batch_k: TrialBatch, tp: TrialParams) -> Float[Array, "T C 3"]:
     if batch_k.estimate_ml:
         # ml force of contact c: scale_c(t) * basis(t) @ coef_c
         ml = jnp.einsum("tk,ck->tc", batch_k.basis, tp.ml_coef) * batch_k.ml_weight
-        f = f.at[..., batch_k.ml_axis].set(ml)
+        f = jnp.where(jnp.arange(3) == batch_k.ml_axis, ml[..., None], f)
     return f
 
 
