@@ -4,9 +4,9 @@ One "step" is what ``jaxbio.identification.fit`` runs per iteration, jitted over
 batch: for ``adam`` the objective (CoM trajectory + root residuals + smoothness + priors), its
 gradient by reverse mode and an optax Adam update; for ``lm`` the residuals, the block Jacobian
 by forward mode, the Schur-complement solve of the damped normal equations and the trial
-objective, as ``fit`` runs them: two programs, the Jacobians (shared with the uncertainty and
-the smoothing evidence) and the update; ``lm_fused`` is the same step as one program, for
-comparison. Free parameters: 18 masses (total fixed), 54 CoM offsets, and per trial the initial
+objective, as ``fit`` runs them: ``lm_split`` as two programs, the Jacobians (shared with the
+uncertainty and the smoothing evidence) and the update, ``fit``'s default on a CPU;
+``lm_fused`` as one program, its default elsewhere. Free parameters: 18 masses (total fixed), 54 CoM offsets, and per trial the initial
 CoM state and cubic-spline medial-lateral forces of two contacts (knots every 40 ms).
 
     python benchmarks/identification.py                      # default sweep, both steps
@@ -127,7 +127,7 @@ def run(ntrial, nframe, dtype, step, steps, repeat, model):
         lam = jnp.asarray(1e-4, g.dtype)
         nu = jnp.asarray(2.0, g.dtype)
         c, r = _bench(lm, (prob, g, t, lam, nu), max(1, steps // 10), repeat)
-        rows.append(("lm", c, r))
+        rows.append(("lm_split", c, r))
         c, r = _bench(jax.jit(_lm_step), (prob, g, t, lam, nu), max(1, steps // 10), repeat)
         rows.append(("lm_fused", c, r))
     return nparam, rows

@@ -828,6 +828,25 @@ def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, r
         f1.unravel_g(jnp.zeros(f1.n_g + 1))
 
 
+def test_split_and_fused_steps_take_the_same_iterates(mini, recovery):
+    # the step as two programs (Jacobians, then update; a rejected step reuses the Jacobians)
+    # or as one: the same Levenberg-Marquardt iterates
+    _, trials = recovery
+    batch, pm, th0 = _dyn_setup(mini, trials[:1])
+    loss = L.Loss((L.CoMTrajectory(1.0, 1e-3), L.RootResidual(1.0, 2.0, 0.5), L.Prior(1.0)))
+    kw = dict(skeleton=mini, theta0=th0, max_steps=4, tol=0.0, progress=False)
+    kw.update(uncertainty=False)
+    a = fit(pm, loss, batch, LevenbergMarquardt(split=True), **kw)
+    b = fit(pm, loss, batch, LevenbergMarquardt(split=False), **kw)
+    assert a.steps == b.steps == 4
+    # (rounding only: XLA fuses the two programs differently from the one)
+    np.testing.assert_allclose(a.loss_history, b.loss_history, rtol=1e-9)
+    for x, y in zip(
+        jax.tree_util.tree_leaves(a.theta), jax.tree_util.tree_leaves(b.theta), strict=True
+    ):
+        np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-11)
+
+
 def test_programs_are_kept_for_the_most_recent_structures(monkeypatch):
     import importlib
 

@@ -147,10 +147,17 @@ class LevenbergMarquardt:
     Attributes:
         lam0: initial damping relative to diag(J^T J).
         lam_max: damping above which the solver stops (no step reduces the loss).
+        split: run a step as two programs, the Jacobians and the update (True), or as one
+            (False); None: split on the CPU, one program elsewhere. Split, the Jacobian
+            program is the one the uncertainty and the smoothing evidence run (compiled
+            once) and a rejected step reuses its Jacobians; on a CPU, where compilation
+            dominates, that is faster end to end. One program runs a step 8-15 % faster on
+            a GPU (BENCHMARKS.md).
     """
 
     lam0: float = 1e-4
     lam_max: float = 1e12
+    split: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -430,8 +437,9 @@ def _lm_update(problem: Problem, g, t, lam, nu, rt, rg, Jtg, Jtt, Jg):
 def _lm_step(problem: Problem, g, t, lam, nu):
     """A Levenberg-Marquardt step as one function: the Jacobians, then :func:`_lm_update`.
 
-    ``fit`` runs the two parts as two programs, so that the Jacobian program is shared with
-    the uncertainty and the smoothing evidence, and a rejected step reuses its Jacobians.
+    With ``LevenbergMarquardt(split=True)`` (the CPU default) ``fit`` runs the two parts as
+    two programs, so that the Jacobian program is shared with the uncertainty and the
+    smoothing evidence, and a rejected step reuses its Jacobians.
     """
     return _lm_update(problem, g, t, lam, nu, *problem.jacobians(g, t))
 
@@ -639,8 +647,10 @@ def fit(
 
 
 def _run_lm(problem, g, t, opt, max_steps, tol, every, path, resume, progress, fast):
+    split = opt.split if opt.split is not None else jax.default_backend() == "cpu"
     jac_fn = program(_jacobians, fast)
     update_fn = program(_lm_update, fast)
+    step_fn = program(_lm_step, fast)
     obj = program(_objective, fast)
     dtype = g.dtype
     state = {
@@ -663,9 +673,13 @@ def _run_lm(problem, g, t, opt, max_steps, tol, every, path, resume, progress, f
         status, message = "diverged", "the objective at the starting point is not finite"
     jac = None
     while status == "max_steps" and step < max_steps:
-        if jac is None:  # a rejected step leaves (g, t), and so their Jacobians, as they were
-            jac = jac_fn(problem, g, t)
-        g2, t2, lam_used, nu, L, L2, ok, finite, gn, pred = update_fn(problem, g, t, lam, nu, *jac)
+        if split:
+            if jac is None:  # a rejected step leaves (g, t), and so their Jacobians, as they were
+                jac = jac_fn(problem, g, t)
+            out = update_fn(problem, g, t, lam, nu, *jac)
+        else:
+            out = step_fn(problem, g, t, lam, nu)
+        g2, t2, lam_used, nu, L, L2, ok, finite, gn, pred = out
         if bool(ok):
             jac = None
         lam_prev, lam = lam, lam_used
