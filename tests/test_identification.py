@@ -796,7 +796,11 @@ def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, r
     kw = dict(skeleton=mini, max_steps=2, tol=0.0, progress=False)
     first = fit(pm, loss, batch, theta0=th0, **kw)
     progs = [F.program(f, False) for f in (F._jacobians, F._lm_update, F._objective)]
-    kept = {k: v for k, v in F._PROGRAMS.items() if k[0] in (F._jacobians, F._lm_update)}
+    kept = {
+        k: v
+        for k, v in F._PROGRAMS.items()
+        if k[0] in (F._jacobians, F._lm_update) and not k[1]  # fit's default compile mode
+    }
     sizes = [p.structures() for p in progs]
     assert min(sizes) >= 1
     traced = {k: v._cache_size() for k, v in kept.items()}
