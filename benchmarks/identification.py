@@ -6,8 +6,9 @@ gradient by reverse mode and an optax Adam update; for ``lm`` the residuals, the
 by forward mode, the Schur-complement solve of the damped normal equations and the trial
 objective, as ``fit`` runs them: ``lm_split`` as two programs, the Jacobians (shared with the
 uncertainty and the smoothing evidence) and the update, ``fit``'s default on a CPU;
-``lm_fused`` as one program, its default elsewhere. Free parameters: 18 masses (total fixed), 54 CoM offsets, and per trial the initial
-CoM state and cubic-spline medial-lateral forces of two contacts (knots every 40 ms).
+``lm_fused`` as one program, its default elsewhere. Free parameters: 18 masses (total
+fixed), 54 CoM offsets, and per trial the initial CoM state and cubic-spline medial-lateral
+forces of two contacts (knots every 40 ms).
 
     python benchmarks/identification.py                      # default sweep, both steps
     python benchmarks/identification.py --trials 64 --frames 1000 --dtype float32 --step adam

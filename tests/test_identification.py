@@ -851,6 +851,12 @@ def test_split_and_fused_steps_take_the_same_iterates(mini, recovery):
         np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-11)
 
 
+def test_make_batch_refuses_an_axis_that_is_not_a_world_axis(mini, recovery):
+    _, trials = recovery
+    with pytest.raises(ValueError, match="`ml_axis` must be the world axis 0, 1 or 2, got 3"):
+        L.make_batch(trials[:1], mini, contact_bodies=("r_foot", "l_foot"), ml_axis=3)
+
+
 def test_programs_are_kept_for_the_most_recent_structures(monkeypatch):
     import importlib
 

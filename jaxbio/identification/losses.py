@@ -316,6 +316,8 @@ def make_batch(
         raise ValueError("`trials` is empty")
     if ml_shape not in ("vertical", "contact"):
         raise ValueError(f"`ml_shape` must be 'vertical' or 'contact', got {ml_shape!r}")
+    if ml_axis not in (0, 1, 2):
+        raise ValueError(f"`ml_axis` must be the world axis 0, 1 or 2, got {ml_axis!r}")
     cb = tuple(b if isinstance(b, int) else skel.body_index(b) for b in contact_bodies)
     nt = [len(t["time"]) for t in trials]
     T = max(nt)
