@@ -811,7 +811,7 @@ def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, r
     # the same programs ran, and traced nothing new
     assert all(F._PROGRAMS.get(k) is v for k, v in kept.items())
     assert {k: v._cache_size() for k, v in kept.items()} == traced
-    # programs beyond PROGRAM_SLOTS structures are dropped, least recently used first
+    # never more than PROGRAM_SLOTS structures are kept (the order: the test below)
     n0 = len(F._PROGRAMS)
     assert n0 <= F.PROGRAM_SLOTS
     F.clear_programs()
