@@ -14,8 +14,10 @@ status flag. Two families of solvers share it:
   Adam warm-up then ``optax.lbfgs`` with its zoom line search, reusing the line search's value
   and gradient through ``optax.value_and_grad_from_state``.
 
-Every step (residuals, derivatives and update) is a single jitted function over the whole
-batch (trials and frames are vmapped). The host loop checks convergence, detects non-finite
+Every step (residuals, derivatives and update) is jitted over the whole batch (trials and
+frames are vmapped): one program, or on the CPU two for the Levenberg-Marquardt step (its
+Jacobians and its update; see :class:`LevenbergMarquardt`). The programs are shared by every
+fit of the same structure (:func:`program`). The host loop checks convergence, detects non-finite
 values (status ``"diverged"``: the last finite iterate is kept, NaN is never returned as an
 estimate), writes checkpoints atomically and resumes from them.
 """
