@@ -794,7 +794,8 @@ def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, r
     batch, pm, th0 = _dyn_setup(mini, trials[:1])
     loss = L.Loss((L.CoMTrajectory(1.0, 1e-3), L.RootResidual(1.0, 2.0, 0.5), L.Prior(1.0)))
     kw = dict(skeleton=mini, max_steps=2, tol=0.0, progress=False)
-    first = fit(pm, loss, batch, theta0=th0, **kw)
+    opt = LevenbergMarquardt(split=True)  # the CPU's default, on every backend here
+    first = fit(pm, loss, batch, opt, theta0=th0, **kw)
     progs = [F.program(f, False) for f in (F._jacobians, F._lm_update, F._objective)]
     kept = {
         k: v
@@ -805,7 +806,7 @@ def test_a_refit_of_the_same_structure_runs_the_programs_compiled_before(mini, r
     assert min(sizes) >= 1
     traced = {k: v._cache_size() for k, v in kept.items()}
     loss2 = L.Loss(tuple(t.rescaled(2.0) if t.sd_fields else t for t in loss.terms))
-    again = fit(pm, loss2, batch, theta0=first.theta, **kw)
+    again = fit(pm, loss2, batch, opt, theta0=first.theta, **kw)
     assert again.uncertainty is not None
     assert [p.structures() for p in progs] == sizes
     # the same programs ran, and traced nothing new
