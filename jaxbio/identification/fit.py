@@ -210,41 +210,37 @@ class Solution(eqx.Module):
 
 # ---- flat views ---------------------------------------------------------------------------
 class _Unravel:
-    """The inverse of ``ravel_pytree`` for one pytree structure, hashable by that structure.
+    """``ravel_pytree``'s unravel for one pytree structure, hashable by that structure.
 
-    ``ravel_pytree``'s own unravel is a new closure per call, and as a static field of
+    ``ravel_pytree``'s unravel is a new closure per call, and as a static field of
     :class:`Flat` it made every :class:`Problem` a new static key: each ``fit`` traced and
     compiled its programs again, even for a problem of the same structure (the reweighted
-    refit, the ML force's re-estimates). Two of these compare equal when the tree structure,
-    leaf shapes and dtypes do, so the compiled programs are reused.
+    refit, the ML force's re-estimates). This wraps that closure; two of these compare equal
+    when the tree structure, leaf shapes and dtypes do, so the compiled programs are reused.
     """
 
-    __slots__ = ("treedef", "shapes", "dtypes")
+    __slots__ = ("_key", "_unravel", "size")
 
     def __init__(self, tree):
-        leaves, self.treedef = jax.tree_util.tree_flatten(tree)
-        self.shapes = tuple(tuple(np.shape(x)) for x in leaves)
-        self.dtypes = tuple(np.dtype(jnp.result_type(x)) for x in leaves)
-
-    def _key(self):
-        return (self.treedef, self.shapes, self.dtypes)
+        flat, self._unravel = ravel_pytree(tree)
+        self.size = int(flat.size)
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        self._key = (
+            treedef,
+            tuple(tuple(np.shape(x)) for x in leaves),
+            tuple(np.dtype(jnp.result_type(x)) for x in leaves),
+        )
 
     def __eq__(self, other):
-        return isinstance(other, _Unravel) and self._key() == other._key()
+        return isinstance(other, _Unravel) and self._key == other._key
 
     def __hash__(self):
-        return hash(self._key())
+        return hash(self._key)
 
     def __call__(self, v):
-        sizes = [int(np.prod(s)) for s in self.shapes]
-        if v.shape != (sum(sizes),):
-            raise ValueError(f"expected a flat vector of {sum(sizes)} values, got {v.shape}")
-        parts = jnp.split(v, np.cumsum(sizes)[:-1].tolist()) if sizes else []
-        leaves = [
-            jnp.reshape(x, sh).astype(dt)
-            for x, sh, dt in zip(parts, self.shapes, self.dtypes, strict=True)
-        ]
-        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+        if v.shape != (self.size,):
+            raise ValueError(f"expected a flat vector of {self.size} values, got {v.shape}")
+        return self._unravel(v)
 
 
 class Flat(eqx.Module):
@@ -274,13 +270,13 @@ class Flat(eqx.Module):
 
 def make_flat(theta, ntrial: int) -> Flat:
     """The :class:`Flat` view of ``theta``'s structure."""
-    g = ravel_pytree(theta["body"])[0]
+    ug = _Unravel(theta["body"])
     if theta["trial"]:
-        t0 = jax.tree_util.tree_map(lambda x: x[0], theta["trial"])
-        ut, n_t = _Unravel(t0), int(ravel_pytree(t0)[0].size)
+        ut = _Unravel(jax.tree_util.tree_map(lambda x: x[0], theta["trial"]))
+        n_t = ut.size
     else:
         ut, n_t = None, 0
-    return Flat(_Unravel(theta["body"]), ut, int(g.size), n_t, int(ntrial))
+    return Flat(ug, ut, ug.size, n_t, int(ntrial))
 
 
 def _batch_slice(batch, k):
