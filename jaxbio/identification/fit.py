@@ -27,6 +27,7 @@ import functools
 import os
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -92,6 +93,7 @@ def jit(fun, *, fast_compile: bool = False, static_argnums=()):
 # enough that a session of many different fits (a test suite) does not keep every program
 PROGRAM_SLOTS = 12
 _PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+_PROGRAMS_LOCK = threading.Lock()
 
 
 class _Program:
@@ -114,18 +116,20 @@ class _Program:
             treedef,
             tuple((np.shape(x), x.dtype if hasattr(x, "dtype") else type(x)) for x in leaves),
         )
-        prog = _PROGRAMS.get(key)
-        if prog is None:
-            prog = _PROGRAMS[key] = jit(self.fun, fast_compile=self.fast_compile)
-            while len(_PROGRAMS) > PROGRAM_SLOTS:
-                _PROGRAMS.popitem(last=False)
-        else:
-            _PROGRAMS.move_to_end(key)
+        with _PROGRAMS_LOCK:  # fits may run from several threads; the call runs unlocked
+            prog = _PROGRAMS.get(key)
+            if prog is None:
+                prog = _PROGRAMS[key] = jit(self.fun, fast_compile=self.fast_compile)
+                while len(_PROGRAMS) > PROGRAM_SLOTS:
+                    _PROGRAMS.popitem(last=False)
+            else:
+                _PROGRAMS.move_to_end(key)
         return prog(*args)
 
     def structures(self) -> int:
         """How many argument structures of this function have a program kept."""
-        return sum(k[0] is self.fun and k[1] == self.fast_compile for k in _PROGRAMS)
+        with _PROGRAMS_LOCK:
+            return sum(k[0] is self.fun and k[1] == self.fast_compile for k in _PROGRAMS)
 
 
 @functools.cache
@@ -139,7 +143,8 @@ def program(fun, fast_compile: bool = False) -> _Program:
 
 def clear_programs() -> None:
     """Drop every kept program (their compiled code is freed with them)."""
-    _PROGRAMS.clear()
+    with _PROGRAMS_LOCK:
+        _PROGRAMS.clear()
 
 
 @dataclass(frozen=True)
