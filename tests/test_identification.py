@@ -324,6 +324,56 @@ def test_ar_prewhitening_is_the_cholesky_whitening_of_the_process():
         L.prewhiten(r, W, valid)
 
 
+def test_prewhitening_starts_each_run_of_kept_frames_afresh():
+    # frames a term leaves out (valid 0) are missing data: each run of kept frames after a
+    # gap is whitened as a series of its own, from the order-0 row on
+    a1, a2 = 1.2, -0.5
+    W = L.ar_whitening(np.stack([_ar2_acf(a1, a2, 6)] * 2), 3)
+    rng = np.random.default_rng(3)
+    T = 40
+    r = rng.standard_normal((T, 2))
+    valid = np.ones(T)
+    valid[12:18] = 0.0  # a gap
+    valid[35:] = 0.0  # padding
+    rm = jnp.asarray(r * valid[:, None])
+    for rho in (W, 0.7):
+        e = np.asarray(L.prewhiten(rm, rho, jnp.asarray(valid)))
+        for a, b in ((0, 12), (18, 35)):
+            alone = L.prewhiten(jnp.asarray(r[a:b]), rho, jnp.ones(b - a))
+            np.testing.assert_allclose(e[a:b], alone, atol=1e-13)
+        assert np.all(e[valid == 0] == 0)
+        # the first kept frame after the gap is the residual itself (order 0)
+        np.testing.assert_allclose(e[18], r[18], atol=1e-14)
+
+
+def test_autocorrelations_over_kept_entries_are_those_of_the_series():
+    # an AR(1) series with most of its frames left out in short runs (as the root residuals
+    # near contact changes at 60 Hz): the autocorrelations over the kept entries are those of
+    # the whole series, not biased low by the lag products lost across the gaps
+    from jaxbio.identification.uncertainty import _acf, _ar1_tau
+
+    phi, T = 0.8, 60000
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal(T)
+    for t in range(1, T):
+        x[t] += phi * x[t - 1]
+    keep = (np.arange(T) % 16) < 6  # runs of 6 kept frames, gaps of 10
+    ones = np.ones((1, T))
+    full = _acf(x[None, :, None], ones, max_lag=5)[0]
+    gapped = _acf((x * keep)[None, :, None], ones, max_lag=5)[0]
+    np.testing.assert_allclose(full, phi ** np.arange(6), atol=0.02)
+    np.testing.assert_allclose(gapped, full, atol=0.03)
+    # the plain lag sums over the zeros of the gaps would give (6 - j) / 6 of them
+    xm = x * keep
+    plain = np.array([np.sum(xm[j:] * xm[: T - j]) for j in range(6)]) / np.sum(xm * xm)
+    assert plain[4] < 0.5 * full[4]
+    _, rho = _ar1_tau((x * keep)[None, :, None], ones)
+    assert abs(rho - phi) < 0.02
+    # without gaps the estimator is the biased one: lag sums over the lag-0 sum
+    want = np.array([np.sum(x[j:] * x[: T - j]) for j in range(6)]) / np.sum(x * x)
+    np.testing.assert_allclose(full, want, rtol=1e-12)
+
+
 # ---- parameter map ------------------------------------------------------------------------
 @pytest.mark.parametrize("com_param", ["moment", "offset"])
 def test_param_map_identity_total_mass_and_truth_roundtrip(mini, com_param):
@@ -870,6 +920,47 @@ def test_programs_are_kept_for_the_most_recent_structures(monkeypatch):
     assert p.structures() == 2
     # the 1-vector's program went first; the 2-vector's was used last
     assert [k[3][0][0] for k in F._PROGRAMS] == [(3,), (2,)]
+    F.clear_programs()
+
+
+def test_programs_are_shared_between_threads(monkeypatch):
+    # fits from several threads at once: each structure gets one program, made by whichever
+    # thread comes first (the others wait for it), and the kept programs stay a bounded LRU
+    import importlib
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    F = importlib.import_module("jaxbio.identification.fit")
+    made, lock = [], threading.Lock()
+    real_jit = F.jit
+
+    def slow_jit(fun, **kw):  # making a program takes a while, so the threads overlap
+        time.sleep(0.02)
+        with lock:
+            made.append(fun)
+        return real_jit(fun, **kw)
+
+    monkeypatch.setattr(F, "jit", slow_jit)
+    F.clear_programs()
+    p = F.program(jnp.cos)
+
+    def work(i):
+        n = 1 + i % 4
+        return n, np.asarray(p(jnp.full(n, 0.25 * i)))
+
+    with ThreadPoolExecutor(8) as ex:
+        out = list(ex.map(work, range(64)))
+    for i, (n, y) in enumerate(out):
+        np.testing.assert_allclose(y, np.cos(np.full(n, 0.25 * i)), rtol=1e-6)
+    assert len(made) == 4 and p.structures() == 4
+    monkeypatch.setattr(F, "PROGRAM_SLOTS", 2)
+    F.clear_programs()
+    with ThreadPoolExecutor(8) as ex:
+        out = list(ex.map(work, range(64)))
+    for i, (n, y) in enumerate(out):
+        np.testing.assert_allclose(y, np.cos(np.full(n, 0.25 * i)), rtol=1e-6)
+    assert p.structures() == 2
     F.clear_programs()
 
 

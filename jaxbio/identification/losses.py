@@ -581,6 +581,13 @@ def force_com(skel: Skeleton, batch_k: TrialBatch, tp: TrialParams, integrator="
     return integrate_com(acc, tp.com0, tp.vcom0, batch_k.dt, integrator)
 
 
+def _run_position(valid):
+    """Frames since the start of each run of kept frames (``valid > 0``), (T,) int."""
+    i = jnp.arange(valid.shape[0])
+    last_gap = jax.lax.cummax(jnp.where(valid > 0, -1, i))
+    return i - last_gap - 1
+
+
 def prewhiten(r, rho, valid):
     """Prewhitening along time of residuals r (T, k) by an AR(1) or AR(p) model.
 
@@ -592,12 +599,20 @@ def prewhiten(r, rho, valid):
     acceleration noise, are not counted as independent samples).
 
     AR(p), ``rho`` the whitening rows ``W`` (k, p+1, p+1) of :func:`ar_whitening`, one set
-    per column of ``r``: ``e[t] = sum_j W[min(t, p), j] r[t-j]``, the innovations of the
-    order-``min(t, p)`` predictor scaled to the residuals' variance (the exact Cholesky
-    whitening of a stationary AR(p) process). Padded frames stay zero.
+    per column of ``r``: ``e[t] = sum_j W[min(m, p), j] r[t-j]``, the innovations of the
+    order-``min(m, p)`` predictor scaled to the residuals' variance (the exact Cholesky
+    whitening of a stationary AR(p) process), with ``m`` the number of kept frames just
+    before ``t``.
+
+    Frames with ``valid == 0`` (padding, or frames a term leaves out, such as the root
+    residuals near contact changes) stay zero, and each run of kept frames after such a gap
+    is whitened from its own start, as a series of its own: the frames of the gap are missing
+    data, not residuals of zero, and a predictor over them would count the first frames after
+    each gap as innovations of the full order (weighted by ``1 / sqrt(v_p)``).
     """
     if isinstance(rho, int | float) and rho == 0:
         return r
+    pos = _run_position(valid)
     if getattr(rho, "ndim", 0) == 3:
         W = jnp.asarray(rho, r.dtype)
         p = W.shape[-1] - 1
@@ -607,9 +622,9 @@ def prewhiten(r, rho, valid):
                 f"prewhiten: `rho` has whitening rows for {W.shape[0]} columns, the residuals "
                 f"have {r.shape[1]}"
             )
-        # e[t] = sum_j W[min(t, p), j] r[t-j], accumulated over the lags (memory O(T k), also
-        # under the forward-mode Jacobian's tangents); rows m < j hold zeros at lag j
-        rows = W[:, jnp.minimum(jnp.arange(T), p), :]  # (k, T, p+1)
+        # e[t] = sum_j W[min(m_t, p), j] r[t-j], accumulated over the lags (memory O(T k),
+        # also under the forward-mode Jacobian's tangents); rows m < j hold zeros at lag j
+        rows = W[:, jnp.minimum(pos, p), :]  # (k, T, p+1)
         e = rows[:, :, 0].T * r
         for j in range(1, min(p, T - 1) + 1):
             e = e + rows[:, :, j].T * jnp.concatenate([jnp.zeros_like(r[:j]), r[: T - j]])
@@ -617,7 +632,7 @@ def prewhiten(r, rho, valid):
     rho = jnp.asarray(rho, r.dtype)
     prev = jnp.concatenate([jnp.zeros_like(r[:1]), r[:-1]])
     e = (r - rho * prev) / jnp.sqrt(1 - rho * rho)
-    e = e.at[0].set(r[0])
+    e = jnp.where((pos == 0)[:, None], r, e)
     return e * valid[:, None]
 
 

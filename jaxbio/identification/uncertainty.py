@@ -98,14 +98,44 @@ class Uncertainty:
         ]
 
 
+def _lag_sums(r, valid, L: int):
+    """Lag products of residuals r (B, T, k) over the entries a term keeps, per column.
+
+    An entry is kept where it is nonzero within ``valid`` (a term gives exactly zero where it
+    leaves a frame out). Returns ``S`` (k, L+1), the sums of ``r[t] r[t+j]`` over the pairs of
+    kept entries, scaled at each lag ``j`` by the pairs a series without gaps would have
+    (``sum_b max(n_b - j, 0)`` for runs of ``n_b`` valid frames) over the pairs kept: the
+    biased (positive semi-definite) estimator of the series as if no entry were missing. A
+    term that leaves out the frames near every contact change, as the root residuals do,
+    would otherwise lose the lag products across each gap, and its autocorrelations would be
+    biased low by the fraction of pairs lost (at 60 Hz with runs of a few frames, by half at
+    two lags).
+    """
+    r = np.asarray(r, float) * valid[..., None]
+    keep = (r != 0) & (valid[..., None] > 0)
+    T = r.shape[1]
+    nvalid = valid.sum(axis=1)
+    n0 = np.sum(keep, axis=(0, 1))  # kept entries per column
+    S = np.zeros((r.shape[2], L + 1))
+    for j in range(min(L, T - 1) + 1):
+        s = np.sum(r[:, j:] * r[:, : T - j], axis=(0, 1))
+        n = np.sum(keep[:, j:] & keep[:, : T - j], axis=(0, 1))
+        full = np.sum(np.maximum(nvalid - j, 0)) / max(nvalid.sum(), 1)
+        # mean lag product over the kept pairs, times the pairs of a gap-free series
+        S[:, j] = np.where(n > 0, s / np.maximum(n, 1) * n0 * full, 0.0)
+    return S
+
+
 def _ar1_tau(r, valid):
-    """Correlation time (1 + rho) / (1 - rho) of residuals r (B, T, k) along T."""
-    r = r * valid[..., None]
-    num = np.sum(r[:, 1:] * r[:, :-1])
-    den = np.sum(r * r)
-    if den <= 0:
+    """Correlation time (1 + rho) / (1 - rho) of residuals r (B, T, k) along T.
+
+    ``rho`` is the lag-1 autocorrelation pooled over the columns, over the kept entries
+    (:func:`_lag_sums`).
+    """
+    S = _lag_sums(r, valid, 1).sum(axis=0)
+    if S[0] <= 0:
         return 1.0, 0.0
-    rho = float(np.clip(num / den, -0.99, 0.9999))
+    rho = float(np.clip(S[1] / S[0], -0.99, 0.9999))
     tau = (1 + rho) / (1 - rho)
     T = max(int(valid.sum(axis=1).max()), 1)
     return float(np.clip(tau, 1.0, max(T / 5.0, 1.0))), rho
@@ -114,19 +144,16 @@ def _ar1_tau(r, valid):
 def _acf(r, valid, max_lag: int = 32):
     """Autocorrelations (k, L+1) of residuals r (B, T, k) along T, per column, pooled over B.
 
-    The biased estimator (sums over all valid frames divided by the lag-0 sum), so that every
-    column's sequence is positive semi-definite; ``L = min(max_lag, T // 5)``.
+    Over the entries a term keeps, gaps corrected (:func:`_lag_sums`); for a series without
+    gaps, the biased estimator (lag sums over all valid frames divided by the lag-0 sum),
+    positive semi-definite. ``L = min(max_lag, T // 5)``.
     """
-    r = r * valid[..., None]
     T = r.shape[1]
     L = int(max(1, min(max_lag, T // 5)))
-    den = np.sum(r * r, axis=(0, 1))
-    out = np.zeros((r.shape[2], L + 1))
-    for j in range(L + 1):
-        out[:, j] = np.sum(r[:, j:] * r[:, : T - j], axis=(0, 1))
-    good = den > 0
-    out[good] /= den[good][:, None]
-    out[~good] = 0.0
+    S = _lag_sums(r, valid, L)
+    out = np.zeros_like(S)
+    good = S[:, 0] > 0
+    out[good] = S[good] / S[good, :1]
     out[~good, 0] = 1.0
     return out
 
