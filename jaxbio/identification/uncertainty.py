@@ -11,7 +11,8 @@ square of the standardised residuals at the optimum, over the entries the term d
 out: a frame a term gives zero weight, such as the root residuals near contact changes or a
 marker not seen, is not counted) and by its correlation time ``tau_k =
 (1 + rho) / (1 - rho)`` (AR(1) estimate from the lag-1 autocorrelation ``rho`` of the residuals
-along time, clipped to [1, T/5]): residuals of CoM trajectories (integrated force noise) and
+along time, over the same kept entries with the lag products lost across gaps corrected for,
+clipped to [1, T/5]): residuals of CoM trajectories (integrated force noise) and
 of filtered data are strongly autocorrelated, and treating them as independent would shrink the
 standard errors by the square root of tau. Prior blocks keep ``c = 1``. With
 ``c_k = 1`` for every block this is ``H^-1``.
