@@ -347,31 +347,51 @@ def test_prewhitening_starts_each_run_of_kept_frames_afresh():
 
 
 def test_autocorrelations_over_kept_entries_are_those_of_the_series():
-    # an AR(1) series with most of its frames left out in short runs (as the root residuals
+    # an AR(2) series with most of its frames left out in short runs (as the root residuals
     # near contact changes at 60 Hz): the autocorrelations over the kept entries are those of
     # the whole series, not biased low by the lag products lost across the gaps
     from jaxbio.identification.uncertainty import _acf, _ar1_tau
 
-    phi, T = 0.8, 60000
+    a1, a2, T = 1.2, -0.5, 60000
     rng = np.random.default_rng(5)
     x = rng.standard_normal(T)
-    for t in range(1, T):
-        x[t] += phi * x[t - 1]
+    for t in range(2, T):
+        x[t] += a1 * x[t - 1] + a2 * x[t - 2]
     keep = (np.arange(T) % 16) < 6  # runs of 6 kept frames, gaps of 10
     ones = np.ones((1, T))
+    want = _ar2_acf(a1, a2, 6)
     full = _acf(x[None, :, None], ones, max_lag=5)[0]
     gapped = _acf((x * keep)[None, :, None], ones, max_lag=5)[0]
-    np.testing.assert_allclose(full, phi ** np.arange(6), atol=0.02)
-    np.testing.assert_allclose(gapped, full, atol=0.03)
-    # the plain lag sums over the zeros of the gaps would give (6 - j) / 6 of them
+    np.testing.assert_allclose(full, want, atol=0.02)
+    np.testing.assert_allclose(gapped, want, atol=0.03)
+    # the plain lag sums over the zeros of the gaps give about (6 - j) / 6 of them
     xm = x * keep
     plain = np.array([np.sum(xm[j:] * xm[: T - j]) for j in range(6)]) / np.sum(xm * xm)
-    assert plain[4] < 0.5 * full[4]
+    assert abs(plain[1] - 5 / 6 * want[1]) < 0.03
     _, rho = _ar1_tau((x * keep)[None, :, None], ones)
-    assert abs(rho - phi) < 0.02
-    # without gaps the estimator is the biased one: lag sums over the lag-0 sum
-    want = np.array([np.sum(x[j:] * x[: T - j]) for j in range(6)]) / np.sum(x * x)
-    np.testing.assert_allclose(full, want, rtol=1e-12)
+    assert abs(rho - want[1]) < 0.02
+    # runs that differ (many pairs of equal values, a few longer runs of white noise): dividing
+    # each lag's sum by its pairs gives a sequence that is not positive definite; the
+    # estimate over the runs is, so the whitener built from it is a stable AR model
+    y = np.zeros(6000)
+    kp = np.zeros(6000, bool)
+    for s0 in range(0, 6000, 100):
+        y[s0 : s0 + 8] = rng.standard_normal(8)  # a longer run of white noise
+        kp[s0 : s0 + 8] = True
+        for u in range(s0 + 10, s0 + 98, 4):  # runs of two equal values
+            y[u : u + 2] = rng.standard_normal()
+            kp[u : u + 2] = True
+    y = y * kp
+    pairs = [kp[j:] & kp[: len(y) - j] for j in range(3)]
+    per_pair = np.array(
+        [np.sum((y[j:] * y[: len(y) - j])[pairs[j]]) / pairs[j].sum() for j in range(3)]
+    )
+    per_pair /= per_pair[0]
+    assert per_pair[2] < 2 * per_pair[1] ** 2 - 1  # the 3x3 Toeplitz matrix is not PD
+    ac = _acf(y[None, :, None], np.ones((1, len(y))), max_lag=6)[0]
+    C = ac[np.abs(np.subtract.outer(np.arange(7), np.arange(7)))]
+    assert np.linalg.eigvalsh(C).min() > 1e-3
+    assert ac[1] > 0.3  # the equal pairs are seen
 
 
 # ---- parameter map ------------------------------------------------------------------------
