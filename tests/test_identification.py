@@ -346,52 +346,35 @@ def test_prewhitening_starts_each_run_of_kept_frames_afresh():
         np.testing.assert_allclose(e[18], r[18], atol=1e-14)
 
 
-def test_autocorrelations_over_kept_entries_are_those_of_the_series():
-    # an AR(2) series with most of its frames left out in short runs (as the root residuals
-    # near contact changes at 60 Hz): the autocorrelations over the kept entries are those of
-    # the whole series, not biased low by the lag products lost across the gaps
+def test_autocorrelations_of_a_term_with_gaps_pool_its_runs():
+    # frames a term leaves out are zeros: the estimate takes no lag product across a gap, so
+    # it is the runs' own biased estimates pooled by their sums of squares, and it stays
+    # positive semi-definite (the AR whitener built from it is stable)
     from jaxbio.identification.uncertainty import _acf, _ar1_tau
 
-    a1, a2, T = 1.2, -0.5, 60000
     rng = np.random.default_rng(5)
-    x = rng.standard_normal(T)
-    for t in range(2, T):
-        x[t] += a1 * x[t - 1] + a2 * x[t - 2]
-    keep = (np.arange(T) % 16) < 6  # runs of 6 kept frames, gaps of 10
-    ones = np.ones((1, T))
-    want = _ar2_acf(a1, a2, 6)
-    full = _acf(x[None, :, None], ones, max_lag=5)[0]
-    gapped = _acf((x * keep)[None, :, None], ones, max_lag=5)[0]
-    np.testing.assert_allclose(full, want, atol=0.02)
-    np.testing.assert_allclose(gapped, want, atol=0.03)
-    # the plain lag sums over the zeros of the gaps give about (6 - j) / 6 of them
-    xm = x * keep
-    plain = np.array([np.sum(xm[j:] * xm[: T - j]) for j in range(6)]) / np.sum(xm * xm)
-    assert abs(plain[1] - 5 / 6 * want[1]) < 0.03
-    _, rho = _ar1_tau((x * keep)[None, :, None], ones)
-    assert abs(rho - want[1]) < 0.02
-    # runs that differ (many pairs of equal values, a few longer runs of white noise): dividing
-    # each lag's sum by its pairs gives a sequence that is not positive definite; the
-    # estimate over the runs is, so the whitener built from it is a stable AR model
-    y = np.zeros(6000)
-    kp = np.zeros(6000, bool)
-    for s0 in range(0, 6000, 100):
-        y[s0 : s0 + 8] = rng.standard_normal(8)  # a longer run of white noise
-        kp[s0 : s0 + 8] = True
-        for u in range(s0 + 10, s0 + 98, 4):  # runs of two equal values
-            y[u : u + 2] = rng.standard_normal()
-            kp[u : u + 2] = True
-    y = y * kp
-    pairs = [kp[j:] & kp[: len(y) - j] for j in range(3)]
-    per_pair = np.array(
-        [np.sum((y[j:] * y[: len(y) - j])[pairs[j]]) / pairs[j].sum() for j in range(3)]
-    )
-    per_pair /= per_pair[0]
-    assert per_pair[2] < 2 * per_pair[1] ** 2 - 1  # the 3x3 Toeplitz matrix is not PD
-    ac = _acf(y[None, :, None], np.ones((1, len(y))), max_lag=6)[0]
-    C = ac[np.abs(np.subtract.outer(np.arange(7), np.arange(7)))]
-    assert np.linalg.eigvalsh(C).min() > 1e-3
-    assert ac[1] > 0.3  # the equal pairs are seen
+    T = 400
+    x = rng.standard_normal((2, T, 2))
+    for t in range(1, T):
+        x[:, t] += 0.8 * x[:, t - 1]
+    keep = np.ones((2, T), bool)
+    keep[0, 50:58] = keep[0, 200:207] = keep[1, 90:120] = False
+    valid = np.ones((2, T))
+    valid[1, 350:] = 0.0  # padding of the shorter trial
+    xm = x * keep[..., None]
+    ac = _acf(xm, valid, max_lag=6)
+    runs = []
+    for b in range(2):
+        edges = np.flatnonzero(np.diff(np.r_[0, keep[b] & (valid[b] > 0), 0]))
+        runs += [x[b, i:j] for i, j in zip(edges[::2], edges[1::2], strict=True)]
+    for c in range(2):
+        num = [sum(np.sum(u[j:, c] * u[: len(u) - j, c]) for u in runs) for j in range(7)]
+        np.testing.assert_allclose(ac[c], np.array(num) / num[0], rtol=1e-12)
+        C = ac[c][np.abs(np.subtract.outer(np.arange(7), np.arange(7)))]
+        assert np.linalg.eigvalsh(C).min() > 0
+    num1 = sum(np.sum(u[1:] * u[:-1]) for u in runs)
+    _, rho = _ar1_tau(xm, valid)
+    np.testing.assert_allclose(rho, num1 / sum(np.sum(u * u) for u in runs), rtol=1e-12)
 
 
 # ---- parameter map ------------------------------------------------------------------------

@@ -11,10 +11,9 @@ square of the standardised residuals at the optimum, over the entries the term d
 out: a frame a term gives zero weight, such as the root residuals near contact changes or a
 marker not seen, is not counted) and by its correlation time ``tau_k =
 (1 + rho) / (1 - rho)`` (AR(1) estimate from the lag-1 autocorrelation ``rho`` of the residuals
-along time, by Burg's method over the runs of the same kept entries, clipped to [1, T/5]):
-residuals of CoM trajectories (integrated force noise) and of filtered data are strongly
-autocorrelated, and treating them as independent would shrink the standard errors by the
-square root of tau. Prior blocks keep ``c = 1``. With
+along time, clipped to [1, T/5]): residuals of CoM trajectories (integrated force noise) and
+of filtered data are strongly autocorrelated, and treating them as independent would shrink the
+standard errors by the square root of tau. Prior blocks keep ``c = 1``. With
 ``c_k = 1`` for every block this is ``H^-1``.
 
 Physical quantities (masses [kg], CoM offsets [m], joint centres [m], ...) get their covariance
@@ -99,84 +98,17 @@ class Uncertainty:
         ]
 
 
-def _reflections(r, valid, order: int):
-    """Reflection coefficients (k, order) of residuals r (B, T, k) along T, by Burg's method.
-
-    Over the entries a term keeps: an entry is kept where it is nonzero within ``valid`` (a
-    term gives exactly zero where it leaves a frame out, such as the root residuals near
-    contact changes), and each run of kept entries is a segment of its own. At order ``m`` the
-    forward and backward prediction errors are those of the windows of ``m + 1`` frames that
-    lie within one run, pooled over runs and trials (Burg's method for segments), so no lag
-    product is taken across a gap and every coefficient satisfies ``|k| <= 1``: the model is
-    stable and its autocorrelations positive definite whatever the gaps. (Lag sums over the
-    zeros of the gaps are biased low by the pairs lost, by half at two lags in runs of a few
-    frames; dividing each lag by its pairs kept removes that bias but, with runs of different
-    lengths and behaviour, gives sequences that are not positive definite.) A column or order
-    without data gets 0.
-    """
-    r = np.asarray(r, float) * valid[..., None]
-    keep = (r != 0) & (valid[..., None] > 0)
-    B, T, k = r.shape
-    # position of each entry in its run of kept entries (-1 where not kept)
-    pos = np.full((B, T, k), -1, dtype=np.int64)
-    run = np.full((B, k), -1, dtype=np.int64)
-    for t in range(T):
-        run = np.where(keep[:, t], run + 1, -1)
-        pos[:, t] = run
-    f = r.copy()  # forward errors of order m at t (window t-m..t)
-    b = r.copy()  # backward errors of order m at t (window t-m..t)
-    out = np.zeros((k, order))
-    for m in range(1, min(order, T - 1) + 1):
-        ok = pos[:, 1:] >= m  # windows t-m..t within one run
-        fm, bm = f[:, 1:], b[:, :-1]
-        num = 2.0 * np.sum(np.where(ok, fm * bm, 0.0), axis=(0, 1))
-        den = np.sum(np.where(ok, fm * fm + bm * bm, 0.0), axis=(0, 1))
-        km = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
-        out[:, m - 1] = km
-        f_new = np.zeros_like(f)
-        b_new = np.zeros_like(b)
-        f_new[:, 1:] = np.where(ok, fm - km * bm, 0.0)
-        b_new[:, 1:] = np.where(ok, bm - km * fm, 0.0)
-        f, b = f_new, b_new
-    return out
-
-
-def _acf_from_reflections(kr, L: int):
-    """Autocorrelations (k, L+1) of the AR models with reflection coefficients ``kr`` (k, p).
-
-    The step-up (inverse Levinson-Durbin) recursion; lags beyond ``p`` follow the order-``p``
-    model. Reflections are clipped to ``|k| <= 0.999``, as :func:`~jaxbio.identification.
-    losses.ar_whitening` does.
-    """
-    kr = np.clip(np.asarray(kr, float), -0.999, 0.999)
-    ncol, p = kr.shape
-    out = np.zeros((ncol, L + 1))
-    for c in range(ncol):
-        a = np.zeros(L + 1)
-        a[0] = 1.0
-        phi = np.zeros(0)
-        v = 1.0
-        for m in range(1, L + 1):
-            km = kr[c, m - 1] if m <= p else 0.0
-            a[m] = km * v + (phi @ a[m - 1 : 0 : -1] if m > 1 else 0.0)
-            phi = np.concatenate([phi - km * phi[::-1], [km]])
-            v *= 1.0 - km * km
-        out[c] = a
-    return out
-
-
 def _ar1_tau(r, valid):
     """Correlation time (1 + rho) / (1 - rho) of residuals r (B, T, k) along T.
 
-    ``rho`` is the lag-1 autocorrelation pooled over the columns, over the kept entries
-    (Burg's estimate over the runs of kept entries, :func:`_reflections`).
+    ``rho`` from the same lag sums as :func:`_acf`, pooled over the columns.
     """
-    rb = np.asarray(r, float) * valid[..., None]
-    flat = rb.transpose(0, 2, 1).reshape(-1, rb.shape[1], 1)  # columns as more series
-    vflat = np.repeat(valid, rb.shape[2], axis=0)
-    if not np.any(flat):
+    r = r * valid[..., None]
+    num = np.sum(r[:, 1:] * r[:, :-1])
+    den = np.sum(r * r)
+    if den <= 0:
         return 1.0, 0.0
-    rho = float(np.clip(_reflections(flat, vflat, 1)[0, 0], -0.99, 0.9999))
+    rho = float(np.clip(num / den, -0.99, 0.9999))
     tau = (1 + rho) / (1 - rho)
     T = max(int(valid.sum(axis=1).max()), 1)
     return float(np.clip(tau, 1.0, max(T / 5.0, 1.0))), rho
@@ -185,13 +117,34 @@ def _ar1_tau(r, valid):
 def _acf(r, valid, max_lag: int = 32):
     """Autocorrelations (k, L+1) of residuals r (B, T, k) along T, per column, pooled over B.
 
-    Those of the AR(L) model fitted by Burg's method over the runs of kept entries
-    (:func:`_reflections`), so that gaps cost no bias and the sequence is positive definite;
-    ``L = min(max_lag, T // 5)``. A column without residuals gets ``[1, 0, ...]``.
+    The biased estimator (sums over all valid frames divided by the lag-0 sum), so that every
+    column's sequence is positive semi-definite; ``L = min(max_lag, T // 5)``.
+
+    Where a term leaves frames out (zeros, such as the root residuals near contact changes),
+    the lag products are those within each run of kept frames, and the estimate is the
+    runs' biased estimates pooled (weighted by their sums of squares): positive semi-definite,
+    but shrunk at lag ``j`` by about ``(n - j) / n`` for runs of ``n`` frames. Two estimates
+    without that shrinkage were tried and not adopted (BENCHMARKS.md, twenty-first round):
+    each lag's sum divided by its pairs kept is not positive definite on the Hamner root
+    residuals (runs of a few frames at 60 Hz). Burg's method over the runs is stable by
+    construction, but it resolves the nearly singular spectrum of residuals low-passed far
+    below the Nyquist frequency (12 Hz at 250 Hz) so sharply that the order-10 model's
+    innovation variance fell below 1e-3 of the residual variance (this estimator:
+    0.009-0.024), and the whitened least squares then leans on the band above the cutoff:
+    on the synthetic study the SE check's error / SE rose to 14-116.
     """
+    r = r * valid[..., None]
     T = r.shape[1]
     L = int(max(1, min(max_lag, T // 5)))
-    return _acf_from_reflections(_reflections(r, valid, L), L)
+    den = np.sum(r * r, axis=(0, 1))
+    out = np.zeros((r.shape[2], L + 1))
+    for j in range(L + 1):
+        out[:, j] = np.sum(r[:, j:] * r[:, : T - j], axis=(0, 1))
+    good = den > 0
+    out[good] /= den[good][:, None]
+    out[~good] = 0.0
+    out[~good, 0] = 1.0
+    return out
 
 
 def gauss_newton(
