@@ -16,7 +16,13 @@ because the repository's registered model is missing (the shipped model fits its
 ~8 cm RMS). With ``--opensim-ik``, both parts take OpenSim 4.6's IK of the shipped model (the
 ``.mot`` of ``produced_opensim46``) instead.
 
-    python experiments/identify_running.py [--out DIR] [--opensim-ik]
+With ``--data DIR``, the same runs on another recording laid out as this one (another
+subject or speed of the same study): ``DIR`` holds ``Setup_IK.xml`` and
+``External_Loads.xml`` (which name their own marker and force files), one scaled model
+(``*scaled*.osim``, in ``DIR`` or else in a folder below it) and, for ``--opensim-ik``, one
+OpenSim IK result (``*_ik*.mot``, from ``produced_opensim46/`` where that exists).
+
+    python experiments/identify_running.py [--out DIR] [--opensim-ik] [--data DIR]
 """
 
 import argparse
@@ -35,6 +41,46 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "opensim_hamner2010_running"
 
 
+def data_overrides(folder, opensim_ik: bool = False) -> list[str]:
+    """``--set`` overrides that point the running config at the recording in ``folder``.
+
+    Raises:
+        FileNotFoundError: naming ``--data``, what was looked for and what was found.
+    """
+    folder = Path(folder).resolve()
+    if not folder.is_dir():
+        raise FileNotFoundError(f"`--data`: no such folder: {folder}")
+
+    def one(patterns, what):
+        # the first pattern that matches anything must match exactly one file
+        for pattern in patterns:
+            found = sorted(p for p in folder.glob(pattern) if p.is_file())
+            if found:
+                break
+        if len(found) != 1:
+            raise FileNotFoundError(
+                f"`--data`: expected one {what} ({' or '.join(patterns)}) in {folder}, found "
+                f"{len(found)}{': ' + ', '.join(str(p) for p in found) if found else ''}"
+            )
+        return found[0]
+
+    sets = []
+    for key, name in (("opensim.ik_setup", "Setup_IK.xml"),
+                      ("opensim.external_loads", "External_Loads.xml")):  # fmt: skip
+        f = folder / name
+        if not f.is_file():
+            raise FileNotFoundError(f"`--data`: expected {name} in {folder}")
+        sets.append(f"{key}={str(f)!r}")
+    model = one(("*scaled*.osim", "**/*scaled*.osim"), "scaled model")
+    sets.append(f"model.path={str(model)!r}")
+    if opensim_ik:
+        # OpenSim 4.6's IK of the model where there is one (as the shipped config), else the
+        # study's own
+        mot = one(("produced_opensim46/*_ik*.mot", "**/*_ik*.mot"), "OpenSim IK result")
+        sets.append(f"opensim.coordinates={str(mot)!r}")
+    return sets
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "identify_running.toml"))
@@ -44,8 +90,20 @@ def main(argv=None) -> int:
         action="store_true",
         help="coordinates from OpenSim's IK of the shipped model (.mot), not jaxbio's IK",
     )
+    ap.add_argument(
+        "--data",
+        default=None,
+        help="a recording laid out as the Hamner subject 02 folder (default: that folder)",
+    )
     args = ap.parse_args(argv)
-    if not DATA.is_dir():
+    data = []
+    if args.data is not None:
+        try:
+            data = data_overrides(args.data, args.opensim_ik)
+        except FileNotFoundError as e:
+            print(f"identify_running: error: {e}", file=sys.stderr)
+            return 2
+    elif not DATA.is_dir():
         print(f"data not found: {DATA}", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
@@ -55,14 +113,15 @@ def main(argv=None) -> int:
 
     base_dir = Path(args.config).resolve().parent
     results = {}
-    extra = ['opensim.ik_setup=""'] if args.opensim_ik else []
+    extra = [*data, 'opensim.ik_setup=""'] if args.opensim_ik else data
     for part, sets in (("A_segments", ["identify.estimate_ml=false"]), ("B_ml_force", [])):
         cfg = cli_identify.load_config(args.config, sets + extra)
         if part == "B_ml_force" and cfg["opensim"]["ik_setup"]:
             # part A's coordinates (registration and IK once): the same file part B would write
             ik = (Path(f"{args.out}_A_segments") / "ik.mot").resolve()
             cfg = cli_identify.load_config(
-                args.config, [*sets, 'opensim.ik_setup=""', f"opensim.coordinates={str(ik)!r}"]
+                args.config,
+                [*sets, *data, 'opensim.ik_setup=""', f"opensim.coordinates={str(ik)!r}"],
             )
         out = Path(f"{args.out}_{part}")
         with atomic_output_dir(out, overwrite=True) as tmp:

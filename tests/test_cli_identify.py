@@ -416,3 +416,53 @@ def test_results_table_reports_the_ml_force_and_its_se_check(run):
     assert "SE check on the measured x force" in text
     assert f"{r['ratio_steady']:.2f}/{r['ratio_transition']:.2f}" in text
     assert f"{100 * s['ml_force_all']['within_2se']:.0f} % of the frames within 2 SE" in text
+
+
+def _identify_running_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "identify_running.py"
+    spec = importlib.util.spec_from_file_location("identify_running_script", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_running_experiment_takes_another_recording_of_the_same_layout(tmp_path, shared_data):
+    from pathlib import Path
+
+    from jaxbio import cli_identify as ci
+
+    mod = _identify_running_script()
+    rec = tmp_path / "subject05"
+    (rec / "ref").mkdir(parents=True)
+    for name in ("Setup_IK.xml", "External_Loads.xml", "ref/subject05_scaled.osim"):
+        (rec / name).write_text("<OpenSimDocument/>")
+    with pytest.raises(FileNotFoundError, match="OpenSim IK result"):
+        mod.data_overrides(rec, opensim_ik=True)
+    (rec / "ref" / "subject05_running_ik.mot").write_text("")
+    sets = mod.data_overrides(rec, opensim_ik=True)
+    cfg_path = Path(__file__).resolve().parents[1] / "configs" / "identify_running.toml"
+    cfg = ci.load_config(cfg_path, sets)
+    assert Path(cfg["model"]["path"]) == rec / "ref" / "subject05_scaled.osim"
+    assert Path(cfg["opensim"]["ik_setup"]) == rec / "Setup_IK.xml"
+    assert Path(cfg["opensim"]["external_loads"]) == rec / "External_Loads.xml"
+    assert Path(cfg["opensim"]["coordinates"]) == rec / "ref" / "subject05_running_ik.mot"
+    # what is missing or ambiguous is named, with the argument
+    (rec / "ref" / "subject05_scaled_v2.osim").write_text("")
+    with pytest.raises(FileNotFoundError, match=r"`--data`: expected one scaled model .* found 2"):
+        mod.data_overrides(rec)
+    (rec / "External_Loads.xml").unlink()
+    with pytest.raises(FileNotFoundError, match="External_Loads.xml"):
+        mod.data_overrides(rec)
+    assert mod.main(["--data", str(tmp_path / "nowhere")]) == 2
+    # on the shipped recording, the overrides name the files the config names
+    ham = shared_data / "opensim_hamner2010_running"
+    if ham.is_dir():
+        default = ci.load_config(cfg_path, [])
+        named = ci.load_config(cfg_path, mod.data_overrides(ham, opensim_ik=True))
+        for sec, key in (("model", "path"), ("opensim", "ik_setup"),
+                         ("opensim", "external_loads"), ("opensim", "coordinates")):  # fmt: skip
+            want = (cfg_path.parent / default[sec][key]).resolve()
+            assert Path(named[sec][key]) == want, key
