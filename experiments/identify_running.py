@@ -121,7 +121,7 @@ def main(argv=None) -> int:
             ik = (Path(f"{args.out}_A_segments") / "ik.mot").resolve()
             cfg = cli_identify.load_config(
                 args.config,
-                [*sets, *data, 'opensim.ik_setup=""', f"opensim.coordinates={str(ik)!r}"],
+                [*sets, *extra, 'opensim.ik_setup=""', f"opensim.coordinates={str(ik)!r}"],
             )
         out = Path(f"{args.out}_{part}")
         with atomic_output_dir(out, overwrite=True) as tmp:

@@ -123,15 +123,10 @@ def _acf(r, valid, max_lag: int = 32):
     Where a term leaves frames out (zeros, such as the root residuals near contact changes),
     the lag products are those within each run of kept frames, and the estimate is the
     runs' biased estimates pooled (weighted by their sums of squares): positive semi-definite,
-    but shrunk at lag ``j`` by about ``(n - j) / n`` for runs of ``n`` frames. Two estimates
-    without that shrinkage were tried and not adopted (BENCHMARKS.md, twenty-first round):
-    each lag's sum divided by its pairs kept is not positive definite on the Hamner root
-    residuals (runs of a few frames at 60 Hz). Burg's method over the runs is stable by
-    construction, but it resolves the nearly singular spectrum of residuals low-passed far
-    below the Nyquist frequency (12 Hz at 250 Hz) so sharply that the order-10 model's
-    innovation variance fell below 1e-3 of the residual variance (this estimator:
-    0.009-0.024), and the whitened least squares then leans on the band above the cutoff:
-    on the synthetic study the SE check's error / SE rose to 14-116.
+    but shrunk at lag ``j`` by about ``(n - j) / n`` for runs of ``n`` frames. The unshrunk
+    alternatives (each lag over the pairs it keeps; Burg's method over the runs) measured
+    worse: not positive definite on the Hamner residuals, and too sharp a spectrum for
+    residuals low-passed far below the Nyquist frequency (BENCHMARKS.md, twenty-first round).
     """
     r = r * valid[..., None]
     T = r.shape[1]
